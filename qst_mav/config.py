@@ -318,6 +318,13 @@ class ControllerConfig:
         hi=1e6,
         doc="generalized STA linear term nu' = ... - k4 s (Moreno-Osorio 2012); proper only",
     )
+    perturbation_filter_s: float = opt(
+        0.0,
+        unit="s",
+        lo=0.0,
+        hi=10.0,
+        doc="time constant of the low-pass on the perturbation estimate (eq P3f); proper only",
+    )
     torque_limit_nm: V3 | None = opt(
         None,
         unit="N m",
@@ -782,6 +789,8 @@ def _post_checks(cfg: Config, path: str) -> Config:
         )
     if c.discretization != "proper" and any(c.k3 + c.k4):
         raise _fail(path, "controller.k3", 'k3 and k4 need discretization = "proper"')
+    if c.discretization != "proper" and c.perturbation_filter_s > 0.0:
+        raise _fail(path, "controller.perturbation_filter_s", 'it needs discretization = "proper"')
     a = cfg.actuators
     if a.kind == "quanser" and a.bias_voltage_v >= a.voltage_limit_v:
         raise _fail(

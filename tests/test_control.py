@@ -13,6 +13,7 @@ import pytest
 
 from qst_mav import config, quat
 from qst_mav.control import ControlStatus, SuperTwistingController
+from qst_mav.control.factory import controller_from_config
 from qst_mav.control.reference import Hold, Sine
 
 FREE = config.load("configs/free_body.toml")
@@ -270,7 +271,7 @@ def test_implicit_total_variation_is_10x_smaller(limits):
 
 
 def test_from_config_and_input_checks():
-    c = SuperTwistingController.from_config(RIG)
+    c = controller_from_config(RIG)
     assert c.torque_limit_nm == pytest.approx((1.1225, 1.1225, 0.3456), abs=1e-3)
     assert c.discretization == "implicit" and c.error == "multiplicative"
     r = Hold().sample(0.0)

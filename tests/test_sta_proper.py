@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from qst_mav import config, quat
 from qst_mav.control import SuperTwistingController, sta
+from qst_mav.control.factory import controller_from_config
 from qst_mav.experiments import configfile, inprocess, metrics
 
 H = 0.004
@@ -345,7 +346,7 @@ def test_k3_k4_only_with_proper():
     raw = configfile.read_raw(CONFIGS / "quanser_3dof_proper.toml")
     cfg = config.load_dict(raw)
     assert cfg.controller.discretization == "proper" and cfg.controller.k4[0] == 400.0
-    c = SuperTwistingController.from_config(cfg)
+    c = controller_from_config(cfg)
     assert c.actuator_time_constant_s == cfg.actuators.time_constant_s > 0.0
     with pytest.raises(config.ConfigError, match=r"controller\.k3"):
         config.load_dict(configfile.edit(raw, {"controller.discretization": "implicit"}))

@@ -34,18 +34,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 from qst_mav import quat
 from qst_mav.control import sta
-from qst_mav.control.checks import check_update_inputs
+from qst_mav.control.checks import check_update_inputs, vec3
+from qst_mav.control.interface import ControlStatus
 from qst_mav.control.reference import RefSample, euler_accels_to_body
-from qst_mav.control.supertwisting import ControlStatus, Vec3, _vec3
+from qst_mav.quat import Quat, Vec3
 
-if TYPE_CHECKING:
-    from qst_mav.config import Config
-
-Quat = tuple[float, float, float, float]
 TWO_PI = 2.0 * math.pi
 RAD2DEG = 180.0 / math.pi
 
@@ -85,12 +81,12 @@ class EulerSuperTwistingController:
             raise ValueError(
                 f"discretization {discretization!r} is not implicit, explicit or proper"
             )
-        self.inertia = _vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
-        self.lam = _vec3(lambda_, "lambda", positive=True)
-        self.k1 = _vec3(k1, "k1", positive=True)
-        self.k2 = _vec3(k2, "k2", positive=True)
+        self.inertia = vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
+        self.lam = vec3(lambda_, "lambda", positive=True)
+        self.k1 = vec3(k1, "k1", positive=True)
+        self.k2 = vec3(k2, "k2", positive=True)
         lim = (math.inf,) * 3 if torque_limit_nm is None else torque_limit_nm
-        self.torque_limit_nm = _vec3(lim, "torque_limit_nm", positive=True)
+        self.torque_limit_nm = vec3(lim, "torque_limit_nm", positive=True)
         self.discretization = discretization
         self.anti_windup = anti_windup
         self._step = sta.implicit_step if discretization == "implicit" else sta.explicit_step
@@ -98,19 +94,6 @@ class EulerSuperTwistingController:
         self._nu = [0.0, 0.0, 0.0]
         self._s_prev: tuple[float, ...] | None = None  # proper: last s and z (sta, eq P3)
         self._z_prev = [0.0, 0.0, 0.0]
-
-    @classmethod
-    def from_config(cls, cfg: Config) -> EulerSuperTwistingController:
-        c = cfg.controller
-        return cls(
-            cfg.plant.inertia_kg_m2,
-            c.lambda_,
-            c.k1,
-            c.k2,
-            cfg.torque_limits_nm(),
-            discretization=c.discretization,
-            anti_windup=c.anti_windup,
-        )
 
     def reset(self) -> None:
         self._nu = [0.0, 0.0, 0.0]

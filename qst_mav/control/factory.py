@@ -8,8 +8,9 @@ take plain numbers (no ``Config`` inside a law, docs/design: layer 2).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from qst_mav.config import CONTROLLER_KINDS, ConfigError
 
@@ -21,69 +22,70 @@ if TYPE_CHECKING:
 def _sta(cfg: Config) -> AttitudeController:
     from qst_mav.control.supertwisting import SuperTwistingController
 
-    return SuperTwistingController.from_config(cfg)
+    c = cfg.controller
+    return SuperTwistingController(
+        cfg.plant.inertia_kg_m2,
+        c.lambda_,
+        c.k1,
+        c.k2,
+        cfg.torque_limits_nm(),
+        error=c.error,
+        discretization=c.discretization,
+        anti_windup=c.anti_windup,
+        k3=c.k3,
+        k4=c.k4,
+        actuator_time_constant_s=cfg.actuators.time_constant_s,
+        perturbation_filter_s=c.perturbation_filter_s,
+    )
 
 
 def _euler_sta(cfg: Config) -> AttitudeController:
     from qst_mav.control.euler_baseline import EulerSuperTwistingController
 
-    return EulerSuperTwistingController.from_config(cfg)
-
-
-def _missing(cfg: Config, name: str) -> ConfigError:
-    # The loader already refuses this; a Config built by hand (dataclasses.replace) may not.
-    return ConfigError(
-        f"{cfg.source}: [controller.{name}] missing required table: "
-        f"controller.kind = {cfg.controller.kind!r} takes its gains from it"
+    c = cfg.controller
+    return EulerSuperTwistingController(
+        cfg.plant.inertia_kg_m2,
+        c.lambda_,
+        c.k1,
+        c.k2,
+        cfg.torque_limits_nm(),
+        discretization=c.discretization,
+        anti_windup=c.anti_windup,
     )
+
+
+def _gains(cfg: Config, table: str) -> dict[str, Any]:
+    """A baseline's ``[controller.TABLE]`` as the law's keyword arguments: the table's
+    dataclass fields are named as the constructor's parameters."""
+    g = getattr(cfg.controller, table)
+    if g is None:
+        # The loader already refuses this; a Config built by hand (dataclasses.replace) may not.
+        raise ConfigError(
+            f"{cfg.source}: [controller.{table}] missing required table: "
+            f"controller.kind = {cfg.controller.kind!r} takes its gains from it"
+        )
+    return {f.name: getattr(g, f.name) for f in dataclasses.fields(g)}
 
 
 def _px4_cascade(cfg: Config) -> AttitudeController:
     from qst_mav.control.px4_cascade import Px4CascadeController
 
-    g = cfg.controller.px4_cascade
-    if g is None:
-        raise _missing(cfg, "px4_cascade")
-    return Px4CascadeController(
-        cfg.plant.inertia_kg_m2,
-        cfg.torque_limits_nm(),
-        attitude_p=g.attitude_p,
-        yaw_weight=g.yaw_weight,
-        rate_limit_rad_s=g.rate_limit_rad_s,
-        rate_p=g.rate_p,
-        rate_i=g.rate_i,
-        rate_d=g.rate_d,
-        integral_limit=g.integral_limit,
-        d_cutoff_hz=g.d_cutoff_hz,
-    )
+    gains = _gains(cfg, "px4_cascade")
+    return Px4CascadeController(cfg.plant.inertia_kg_m2, cfg.torque_limits_nm(), **gains)
 
 
 def _lqr(cfg: Config) -> AttitudeController:
     from qst_mav.control.lqr import LqrController
 
-    g = cfg.controller.lqr
-    if g is None:
-        raise _missing(cfg, "lqr")
-    return LqrController(
-        cfg.plant.inertia_kg_m2,
-        cfg.torque_limits_nm(),
-        q_integral=g.q_integral,
-        q_attitude=g.q_attitude,
-        q_rate=g.q_rate,
-        torque_weight=g.torque_weight,
-        integral_limit=g.integral_limit,
-    )
+    gains = _gains(cfg, "lqr")
+    return LqrController(cfg.plant.inertia_kg_m2, cfg.torque_limits_nm(), **gains)
 
 
 def _geometric(cfg: Config) -> AttitudeController:
     from qst_mav.control.geometric import GeometricController
 
-    g = cfg.controller.geometric
-    if g is None:
-        raise _missing(cfg, "geometric")
-    return GeometricController(
-        cfg.plant.inertia_kg_m2, cfg.torque_limits_nm(), k_r=g.k_r, k_w=g.k_w
-    )
+    gains = _gains(cfg, "geometric")
+    return GeometricController(cfg.plant.inertia_kg_m2, cfg.torque_limits_nm(), **gains)
 
 
 _BUILDERS: dict[str, Callable[[Config], AttitudeController]] = {

@@ -33,10 +33,9 @@ import math
 from collections.abc import Sequence
 
 from qst_mav import quat
-from qst_mav.control.checks import check_update_inputs
-from qst_mav.control.interface import saturate
+from qst_mav.control.checks import check_update_inputs, vec3
+from qst_mav.control.interface import ControlStatus, saturate
 from qst_mav.control.reference import RefSample
-from qst_mav.control.supertwisting import ControlStatus, _vec3
 from qst_mav.quat import Quat, Vec3
 
 RAD2DEG = 180.0 / math.pi
@@ -54,10 +53,10 @@ class GeometricController:
         k_r: Sequence[float],
         k_w: Sequence[float],
     ) -> None:
-        self.inertia = _vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
-        self.torque_limit_nm = _vec3(torque_limit_nm, "torque_limit_nm", positive=True)
-        self.k_r = _vec3(k_r, "k_r", positive=True)
-        self.k_w = _vec3(k_w, "k_w", positive=True)
+        self.inertia = vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
+        self.torque_limit_nm = vec3(torque_limit_nm, "torque_limit_nm", positive=True)
+        self.k_r = vec3(k_r, "k_r", positive=True)
+        self.k_w = vec3(k_w, "k_w", positive=True)
 
     def reset(self) -> None:
         """Nothing to clear: the law has no memory."""

@@ -1,7 +1,7 @@
 """The one interface every attitude law implements (``controller.kind``), and its saturation.
 
 A law is a plain object: ``update(q, omega_rad_s, ref, dt_s)`` returns the body torque in N m
-and a read-only :class:`~qst_mav.control.supertwisting.ControlStatus`; ``reset()`` clears its
+and a read-only :class:`ControlStatus`; ``reset()`` clears its
 memory (integrators, filters). No I/O, no clock, no ``Config`` inside a law: the wiring is
 :func:`qst_mav.control.factory.controller_from_config`.
 
@@ -18,11 +18,30 @@ says which in its docstring:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol
 
 from qst_mav.control.reference import RefSample
-from qst_mav.control.supertwisting import Bool3, ControlStatus
 from qst_mav.quat import Quat, Vec3
+
+Bool3 = tuple[bool, bool, bool]
+
+
+@dataclass(frozen=True, slots=True)
+class ControlStatus:
+    """Read-only internals of one update.
+
+    ``s`` sliding variable (eq 17, rad/s), ``integral`` the integral term ``nu = -k2 int
+    sign(s)`` of eq 24 after this update (rad/s^2), ``z`` the corrective term of eq 24 as
+    applied (after saturation, rad/s^2), ``saturated`` per axis, ``error_deg`` the attitude
+    error angle (shortest rotation between q and q_d).
+    """
+
+    s: Vec3
+    integral: Vec3
+    z: Vec3
+    saturated: Bool3
+    error_deg: float
 
 
 class AttitudeController(Protocol):

@@ -35,10 +35,9 @@ import math
 from collections.abc import Sequence
 
 from qst_mav import quat
-from qst_mav.control.checks import check_update_inputs
-from qst_mav.control.interface import saturate
+from qst_mav.control.checks import check_update_inputs, vec3
+from qst_mav.control.interface import ControlStatus, saturate
 from qst_mav.control.reference import RefSample
-from qst_mav.control.supertwisting import ControlStatus, _vec3
 from qst_mav.quat import Quat, Vec3
 
 RAD2DEG = 180.0 / math.pi
@@ -80,11 +79,11 @@ class LqrController:
     ) -> None:
         if not (torque_weight > 0.0 and 0.0 <= integral_limit <= 1.0):
             raise ValueError("torque_weight must be positive and integral_limit in [0, 1]")
-        self.inertia = _vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
-        self.torque_limit_nm = _vec3(torque_limit_nm, "torque_limit_nm", positive=True)
-        qi = _vec3(q_integral, "q_integral", positive=True)
-        qa = _vec3(q_attitude, "q_attitude", positive=True)
-        qr = _vec3(q_rate, "q_rate")
+        self.inertia = vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
+        self.torque_limit_nm = vec3(torque_limit_nm, "torque_limit_nm", positive=True)
+        qi = vec3(q_integral, "q_integral", positive=True)
+        qa = vec3(q_attitude, "q_attitude", positive=True)
+        qr = vec3(q_rate, "q_rate")
         gains = [
             lqr_axis_gains(self.inertia[i], self.torque_limit_nm[i], (qi[i], qa[i], qr[i]),
                            torque_weight)

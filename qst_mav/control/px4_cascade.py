@@ -51,10 +51,9 @@ import math
 from collections.abc import Sequence
 
 from qst_mav import quat
-from qst_mav.control.checks import check_update_inputs
-from qst_mav.control.interface import saturate
+from qst_mav.control.checks import check_update_inputs, vec3
+from qst_mav.control.interface import ControlStatus, saturate
 from qst_mav.control.reference import RefSample
-from qst_mav.control.supertwisting import ControlStatus, _vec3
 from qst_mav.quat import Quat, Vec3
 
 RAD2DEG = 180.0 / math.pi
@@ -92,15 +91,15 @@ class Px4CascadeController:
             raise ValueError(f"yaw_weight must be in (0, 1], got {yaw_weight!r}")
         if not (0.0 <= integral_limit <= 1.0 and d_cutoff_hz > 0.0):
             raise ValueError("integral_limit must be in [0, 1] and d_cutoff_hz positive")
-        self.inertia = _vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
-        self.torque_limit_nm = _vec3(torque_limit_nm, "torque_limit_nm", positive=True)
-        p = _vec3(attitude_p, "attitude_p", positive=True)
+        self.inertia = vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
+        self.torque_limit_nm = vec3(torque_limit_nm, "torque_limit_nm", positive=True)
+        p = vec3(attitude_p, "attitude_p", positive=True)
         self.attitude_p: Vec3 = (p[0], p[1], p[2] / yaw_weight)  # setProportionalGain
         self.yaw_weight = yaw_weight
-        self.rate_limit = _vec3(rate_limit_rad_s, "rate_limit_rad_s", positive=True)
-        self.rate_p = _vec3(rate_p, "rate_p", positive=True)
-        self.rate_i = _vec3(rate_i, "rate_i")
-        self.rate_d = _vec3(rate_d, "rate_d")
+        self.rate_limit = vec3(rate_limit_rad_s, "rate_limit_rad_s", positive=True)
+        self.rate_p = vec3(rate_p, "rate_p", positive=True)
+        self.rate_i = vec3(rate_i, "rate_i")
+        self.rate_d = vec3(rate_d, "rate_d")
         self.i_limit = tuple(
             integral_limit * t / j for t, j in zip(self.torque_limit_nm, self.inertia, strict=True)
         )

@@ -193,24 +193,13 @@ def implicit_step(
     anti_windup: bool = True,
     nu_max: float = INF,
 ) -> tuple[float, float, bool]:
-    """Closed-form implicit STA step (three cases above): (z applied, nu_{k+1}, saturated)."""
-    w = s + h * nu
-    b = h * h * k2
-    if w > b:
-        c = w - b
-        hk1 = h * k1
-        r = 2.0 * c / (hk1 + math.sqrt(hk1 * hk1 + 4.0 * c))
-        nu_next = nu - h * k2
-        z = -k1 * r + nu_next
-    elif w < -b:
-        c = -w - b
-        hk1 = h * k1
-        r = 2.0 * c / (hk1 + math.sqrt(hk1 * hk1 + 4.0 * c))
-        nu_next = nu + h * k2
-        z = k1 * r + nu_next
-    else:
-        nu_next = -s / h
-        z = nu_next
+    """Closed-form implicit STA step (three cases above): (z applied, nu_{k+1}, saturated).
+
+    Unsaturated, (I) is (P4) with p^ = 0 and k3 = k4 = 0, so the same :func:`_solve` gives it."""
+    g = h * k2
+    _, root, sg = _solve(s / h + nu, 1.0 / h, k1, g)
+    nu_next = nu - g * sg  # case 1: nu - (s / h + nu) = -s / h
+    z = -root + nu_next
     sat = False
     if z > z_hi or z < z_lo:
         sat = True
@@ -220,9 +209,9 @@ def implicit_step(
         # integral's direction (sign(0) = 0 in the measure-zero case s+ = 0 exactly).
         sp = s + h * z
         if sp > 0.0:
-            nu_next = nu - h * k2
+            nu_next = nu - g
         elif sp < 0.0:
-            nu_next = nu + h * k2
+            nu_next = nu + g
         else:
             nu_next = nu
         if anti_windup and ((high and nu_next > nu) or (not high and nu_next < nu)):
@@ -269,6 +258,25 @@ def proper_step(
     actuator lag); pass ``s_prev = s``, ``a_prev = 0`` on the first step (no perturbation
     estimate yet). Returns (z applied, nu_{k+1}, saturated)."""
     p_hat = (s - s_prev) / h - a_prev  # (P3)
+    return proper_step_p(s, nu, p_hat, k1, k2, h, z_lo, z_hi, anti_windup, nu_max, k3, k4)
+
+
+def proper_step_p(
+    s: float,
+    nu: float,
+    p_hat: float,
+    k1: float,
+    k2: float,
+    h: float,
+    z_lo: float = -INF,
+    z_hi: float = INF,
+    anti_windup: bool = True,
+    nu_max: float = INF,
+    k3: float = 0.0,
+    k4: float = 0.0,
+) -> tuple[float, float, bool]:
+    """:func:`proper_step` given the perturbation estimate ``p_hat`` itself ((P3), or its
+    low-passed form (P3f)): (P4)-(P5) and (C). Returns (z applied, nu_{k+1}, saturated)."""
     g = h * k2
     sigma, root, sg = _solve(s / h + nu + p_hat, 1.0 / h + k3 + h * k4, k1, g)  # (P4)
     nu_next = nu - g * sg - h * k4 * sigma  # (P5)

@@ -64,48 +64,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 from qst_mav.control import sta
+from qst_mav.control.checks import vec3
+from qst_mav.control.interface import Bool3, ControlStatus
 from qst_mav.control.reference import RefSample
+from qst_mav.quat import Quat, Vec3
 
-if TYPE_CHECKING:
-    from qst_mav.config import Config
-
-Vec3 = tuple[float, float, float]
-Quat = tuple[float, float, float, float]
-Bool3 = tuple[bool, bool, bool]
+__all__ = ["DISCRETIZATIONS", "ERRORS", "Bool3", "ControlStatus", "SuperTwistingController"]
 
 RAD2DEG = 180.0 / math.pi
 ERRORS = ("multiplicative", "paper")
 DISCRETIZATIONS = ("implicit", "explicit", "proper")
-
-
-@dataclass(frozen=True, slots=True)
-class ControlStatus:
-    """Read-only internals of one update.
-
-    ``s`` sliding variable (eq 17, rad/s), ``integral`` the integral term ``nu = -k2 int
-    sign(s)`` of eq 24 after this update (rad/s^2), ``z`` the corrective term of eq 24 as
-    applied (after saturation, rad/s^2), ``saturated`` per axis, ``error_deg`` the attitude
-    error angle (shortest rotation between q and q_d).
-    """
-
-    s: Vec3
-    integral: Vec3
-    z: Vec3
-    saturated: Bool3
-    error_deg: float
-
-
-def _vec3(v: Sequence[float], name: str, positive: bool = False) -> Vec3:
-    t = tuple(float(x) for x in v)
-    if len(t) != 3 or not all(math.isfinite(x) or (x == math.inf and positive) for x in t):
-        raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
-    if positive and not all(x > 0.0 for x in t):
-        raise ValueError(f"{name} must be positive, got {v!r}")
-    return (t[0], t[1], t[2])
+# (s0, s1, s2, a_ff x, y, z): the sliding variable (eq 17) and the feed-forward (eq 23)
+Terms = tuple[float, float, float, float, float, float]
 
 
 def _angle_deg(q: Quat, q_d: Quat) -> float:
@@ -113,12 +85,76 @@ def _angle_deg(q: Quat, q_d: Quat) -> float:
     return 2.0 * math.acos(d if d < 1.0 else 1.0) * RAD2DEG
 
 
+def multiplicative_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
+    """s (eq 17) and a_ff on the shortest-path error quaternion (module docstring); q unit."""
+    qw, qx, qy, qz = q
+    wx, wy, wz = w
+    dw, dx, dy, dz = ref.q_d
+    odx, ody, odz = ref.omega_d_rad_s
+    adx, ady, adz = ref.omegadot_d_rad_s2
+    lx, ly, lz = lam
+    # q_e = conj(q_d) * q, shortest path (eta >= 0).
+    ew_ = dw * qw + dx * qx + dy * qy + dz * qz
+    ex = dw * qx - dx * qw - dy * qz + dz * qy
+    ey = dw * qy + dx * qz - dy * qw - dz * qx
+    ez = dw * qz - dx * qy + dy * qx - dz * qw
+    if ew_ < 0.0:
+        ew_, ex, ey, ez = -ew_, -ex, -ey, -ez
+    # R(q_e)^T v = conj(q_e) v q_e: desired-frame vectors in the body frame.
+    rx, ry, rz = _rotate_inv(ew_, ex, ey, ez, odx, ody, odz)
+    bx, by, bz = _rotate_inv(ew_, ex, ey, ez, adx, ady, adz)
+    # e_w = omega - R^T omega_d
+    vx, vy, vz = wx - rx, wy - ry, wz - rz
+    # e_q' = 1/2 (eta I + [eps x]) e_w
+    tx = ew_ * vx + (ey * vz - ez * vy)
+    ty = ew_ * vy + (ez * vx - ex * vz)
+    tz = ew_ * vz + (ex * vy - ey * vx)
+    # a_ff = R^T omegadot_d - omega x (R^T omega_d) - 1/2 Lambda T(q_e) e_w
+    return (
+        vx + lx * ex,
+        vy + ly * ey,
+        vz + lz * ez,
+        bx - (wy * rz - wz * ry) - 0.5 * lx * tx,
+        by - (wz * rx - wx * rz) - 0.5 * ly * ty,
+        bz - (wx * ry - wy * rx) - 0.5 * lz * tz,
+    )
+
+
+def paper_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
+    """s (eq 17) and a_ff (eq 23) with eq 18-19 as printed, vector parts; no sign fix (see the
+    module docstring); q unit."""
+    qw, qx, qy, qz = q
+    wx, wy, wz = w
+    dw, dx, dy, dz = ref.q_d
+    odx, ody, odz = ref.omega_d_rad_s
+    adx, ady, adz = ref.omegadot_d_rad_s2
+    lx, ly, lz = lam
+    # vec(S(Q) omega) = q0 omega + q x omega; vec(qdot_d) = 1/2 (q_d0 w_d + q_d x w_d)
+    sx = qw * wx + (qy * wz - qz * wy)
+    sy = qw * wy + (qz * wx - qx * wz)
+    sz = qw * wz + (qx * wy - qy * wx)
+    px = 0.5 * (dw * odx + (dy * odz - dz * ody))
+    py = 0.5 * (dw * ody + (dz * odx - dx * odz))
+    pz = 0.5 * (dw * odz + (dx * ody - dy * odx))
+    # eq 17 with e_q = vec(q) - vec(q_d), e_w = omega - omega_d; eq 23:
+    # omegadot_d - 1/2 lambda S(Q) omega + lambda qdot_d
+    return (
+        wx - odx + lx * (qx - dx),
+        wy - ody + ly * (qy - dy),
+        wz - odz + lz * (qz - dz),
+        adx - 0.5 * lx * sx + lx * px,
+        ady - 0.5 * ly * sy + ly * py,
+        adz - 0.5 * lz * sz + lz * pz,
+    )
+
+
 class SuperTwistingController:
     """Quaternion super-twisting attitude control (module docstring): torque in N m, body FRD.
 
     ``update(q, omega_rad_s, ref, dt_s)`` returns ``(tau_nm, ControlStatus)``; ``reset()``
     clears the integral terms. ``q`` is normalized here; a non-finite input or ``dt_s <= 0``
-    raises ValueError.
+    raises ValueError. Built from a configuration by
+    :func:`qst_mav.control.factory.controller_from_config`.
     """
 
     def __init__(
@@ -135,6 +171,7 @@ class SuperTwistingController:
         k3: Sequence[float] = (0.0, 0.0, 0.0),
         k4: Sequence[float] = (0.0, 0.0, 0.0),
         actuator_time_constant_s: float = 0.0,
+        perturbation_filter_s: float = 0.0,
     ) -> None:
         if error not in ERRORS:
             raise ValueError(f"error formulation {error!r} is not one of {', '.join(ERRORS)}")
@@ -142,101 +179,105 @@ class SuperTwistingController:
             raise ValueError(
                 f"discretization {discretization!r} is not one of {', '.join(DISCRETIZATIONS)}"
             )
-        self.inertia = _vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
-        self.lam = _vec3(lambda_, "lambda", positive=True)
-        self.k1 = _vec3(k1, "k1", positive=True)
-        self.k2 = _vec3(k2, "k2", positive=True)
-        # generalized super-twisting linear terms (sta, eq P1-P5), proper discretization only
-        self.k3 = _vec3(k3, "k3")
-        self.k4 = _vec3(k4, "k4")
-        if not all(x >= 0.0 for x in self.k3 + self.k4):
-            raise ValueError(f"k3 and k4 must be >= 0, got {k3!r}, {k4!r}")
-        if discretization != "proper" and any(self.k3 + self.k4):
-            raise ValueError("k3 and k4 are only implemented in the proper discretization")
-        if not (math.isfinite(actuator_time_constant_s) and actuator_time_constant_s >= 0.0):
-            raise ValueError(
-                f"actuator_time_constant_s must be >= 0, got {actuator_time_constant_s}"
-            )
-        self.actuator_time_constant_s = actuator_time_constant_s
+        self.inertia = vec3(inertia_kg_m2, "inertia_kg_m2", positive=True)
+        self.lam = vec3(lambda_, "lambda", positive=True)
+        self.k1 = vec3(k1, "k1", positive=True)
+        self.k2 = vec3(k2, "k2", positive=True)
+        self._set_proper_terms(discretization, k3, k4, actuator_time_constant_s,
+                               perturbation_filter_s)  # fmt: skip
         lim = (math.inf,) * 3 if torque_limit_nm is None else torque_limit_nm
-        self.torque_limit_nm = _vec3(lim, "torque_limit_nm", positive=True)
+        self.torque_limit_nm = vec3(lim, "torque_limit_nm", positive=True)
         self.error = error
         self.discretization = discretization
         self.anti_windup = anti_windup
         self._step = sta.implicit_step if discretization == "implicit" else sta.explicit_step
-        self._proper = discretization == "proper"
-        self._multiplicative = error == "multiplicative"
-        self.nu_max = tuple(t / j for t, j in zip(self.torque_limit_nm, self.inertia, strict=True))
-        self._nu: list[float] = [0.0, 0.0, 0.0]
-        # proper: the last step's s and z, the actuator lag's state (sta, eq P3-P3')
-        self._s_prev: list[float] | None = None
-        self._z_prev: list[float] = [0.0, 0.0, 0.0]
-        self._a: list[float] = [0.0, 0.0, 0.0]
-
-    @classmethod
-    def from_config(cls, cfg: Config) -> SuperTwistingController:
-        c = cfg.controller
-        return cls(
-            cfg.plant.inertia_kg_m2,
-            c.lambda_,
-            c.k1,
-            c.k2,
-            cfg.torque_limits_nm(),
-            error=c.error,
-            discretization=c.discretization,
-            anti_windup=c.anti_windup,
-            k3=c.k3,
-            k4=c.k4,
-            actuator_time_constant_s=cfg.actuators.time_constant_s,
+        self._terms = multiplicative_terms if error == "multiplicative" else paper_terms
+        self._corrective = (
+            self._corrective_proper if discretization == "proper" else self._corrective_classic
         )
+        self.nu_max = tuple(t / j for t, j in zip(self.torque_limit_nm, self.inertia, strict=True))
+        self.reset()
+
+    def _set_proper_terms(
+        self, disc: str, k3: Sequence[float], k4: Sequence[float], t_m: float, t_p: float
+    ) -> None:
+        # generalized super-twisting linear terms (sta, eq P1-P5), proper discretization only
+        self.k3 = vec3(k3, "k3")
+        self.k4 = vec3(k4, "k4")
+        if not all(x >= 0.0 for x in self.k3 + self.k4):
+            raise ValueError(f"k3 and k4 must be >= 0, got {k3!r}, {k4!r}")
+        if disc != "proper" and any(self.k3 + self.k4):
+            raise ValueError("k3 and k4 are only implemented in the proper discretization")
+        for name, v in (("actuator_time_constant_s", t_m), ("perturbation_filter_s", t_p)):
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be >= 0, got {v}")
+        self.actuator_time_constant_s = t_m
+        self.perturbation_filter_s = t_p
+        self._alpha_h = (-1.0, 1.0)  # (h, alpha of eq P3f at h), cached
 
     def reset(self) -> None:
         """Clear the integral terms (eq 24's integral starts again from 0) and, for the proper
         discretization, the perturbation estimate's memory."""
         self._nu = [0.0, 0.0, 0.0]
-        self._s_prev = None
+        # proper: the last step's s and z, the actuator lag's state, p^ (sta, eq P3-P3f)
+        self._s_prev: list[float] | None = None
         self._z_prev = [0.0, 0.0, 0.0]
         self._a = [0.0, 0.0, 0.0]
+        self._p = [0.0, 0.0, 0.0]
 
     @property
     def integral(self) -> Vec3:
         return (self._nu[0], self._nu[1], self._nu[2])
 
-    def _corrective(
-        self,
-        s0: float,
-        s1: float,
-        s2: float,
-        h: float,
-        b0: tuple[float, float],
-        b1: tuple[float, float],
-        b2: tuple[float, float],
+    def _corrective_classic(
+        self, s0: float, s1: float, s2: float, h: float, b: tuple[float, ...]
     ) -> tuple[float, float, float, bool, bool, bool]:
-        """One discrete STA step per axis (:mod:`qst_mav.control.sta`), z within (lo, hi)."""
-        nu, k1, k2, aw, nm = self._nu, self.k1, self.k2, self.anti_windup, self.nu_max
-        if self._proper:
-            sp = self._s_prev if self._s_prev is not None else [s0, s1, s2]
-            zp, a, tm = self._z_prev, self._a, self.actuator_time_constant_s
-            m0, a[0] = sta.lag(a[0], zp[0], h, tm)
-            m1, a[1] = sta.lag(a[1], zp[1], h, tm)
-            m2, a[2] = sta.lag(a[2], zp[2], h, tm)
-            ps, k3, k4 = sta.proper_step, self.k3, self.k4
-            z0, nu[0], sat0 = ps(
-                s0, nu[0], sp[0], m0, k1[0], k2[0], h, *b0, aw, nm[0], k3[0], k4[0]
-            )
-            z1, nu[1], sat1 = ps(
-                s1, nu[1], sp[1], m1, k1[1], k2[1], h, *b1, aw, nm[1], k3[1], k4[1]
-            )
-            z2, nu[2], sat2 = ps(
-                s2, nu[2], sp[2], m2, k1[2], k2[2], h, *b2, aw, nm[2], k3[2], k4[2]
-            )
-            self._s_prev = [s0, s1, s2]
-            self._z_prev = [z0, z1, z2]
+        """The explicit or implicit step per axis (:mod:`qst_mav.control.sta`), z within the
+        bounds ``b = (lo0, hi0, lo1, hi1, lo2, hi2)``."""
+        nu, k1, k2, aw, nm, st = (
+            self._nu,
+            self.k1,
+            self.k2,
+            self.anti_windup,
+            self.nu_max,
+            self._step,
+        )
+        z0, nu[0], sat0 = st(s0, nu[0], k1[0], k2[0], h, b[0], b[1], aw, nm[0])
+        z1, nu[1], sat1 = st(s1, nu[1], k1[1], k2[1], h, b[2], b[3], aw, nm[1])
+        z2, nu[2], sat2 = st(s2, nu[2], k1[2], k2[2], h, b[4], b[5], aw, nm[2])
+        return z0, z1, z2, sat0, sat1, sat2
+
+    def _perturbation(self, s0: float, s1: float, s2: float, h: float) -> list[float]:
+        """p^ per axis: (P3') through the actuator lag, low-passed by (P3f)."""
+        sp = self._s_prev if self._s_prev is not None else (s0, s1, s2)
+        zp, a, p, tm = self._z_prev, self._a, self._p, self.actuator_time_constant_s
+        if self._alpha_h[0] != h:
+            t_p = self.perturbation_filter_s
+            self._alpha_h = (h, 1.0 if t_p <= 0.0 else -math.expm1(-h / t_p))
+        al = self._alpha_h[1]
+        m0, a[0] = sta.lag(a[0], zp[0], h, tm)
+        m1, a[1] = sta.lag(a[1], zp[1], h, tm)
+        m2, a[2] = sta.lag(a[2], zp[2], h, tm)
+        if al == 1.0:  # no filter: (P3') exactly
+            p[0], p[1], p[2] = (s0 - sp[0]) / h - m0, (s1 - sp[1]) / h - m1, (s2 - sp[2]) / h - m2
         else:
-            st = self._step
-            z0, nu[0], sat0 = st(s0, nu[0], k1[0], k2[0], h, *b0, aw, nm[0])
-            z1, nu[1], sat1 = st(s1, nu[1], k1[1], k2[1], h, *b1, aw, nm[1])
-            z2, nu[2], sat2 = st(s2, nu[2], k1[2], k2[2], h, *b2, aw, nm[2])
+            p[0] += al * ((s0 - sp[0]) / h - m0 - p[0])
+            p[1] += al * ((s1 - sp[1]) / h - m1 - p[1])
+            p[2] += al * ((s2 - sp[2]) / h - m2 - p[2])
+        return p
+
+    def _corrective_proper(
+        self, s0: float, s1: float, s2: float, h: float, b: tuple[float, ...]
+    ) -> tuple[float, float, float, bool, bool, bool]:
+        """The proper step per axis (:mod:`qst_mav.control.sta`, eq P3-P5, C)."""
+        p = self._perturbation(s0, s1, s2, h)
+        nu, k1, k2, aw, nm = self._nu, self.k1, self.k2, self.anti_windup, self.nu_max
+        ps, k3, k4 = sta.proper_step_p, self.k3, self.k4
+        z0, nu[0], sat0 = ps(s0, nu[0], p[0], k1[0], k2[0], h, b[0], b[1], aw, nm[0], k3[0], k4[0])
+        z1, nu[1], sat1 = ps(s1, nu[1], p[1], k1[1], k2[1], h, b[2], b[3], aw, nm[1], k3[1], k4[1])
+        z2, nu[2], sat2 = ps(s2, nu[2], p[2], k1[2], k2[2], h, b[4], b[5], aw, nm[2], k3[2], k4[2])
+        self._s_prev = [s0, s1, s2]
+        self._z_prev = [z0, z1, z2]
         return z0, z1, z2, sat0, sat1, sat2
 
     def update(
@@ -251,69 +292,20 @@ class SuperTwistingController:
         if not (n2 > 1e-24 and n2 != math.inf):
             raise ValueError(f"quaternion {q!r} is zero, NaN or infinite")
         inv_n = 1.0 / math.sqrt(n2)
-        qw, qx, qy, qz = q[0] * inv_n, q[1] * inv_n, q[2] * inv_n, q[3] * inv_n
-        dw, dx, dy, dz = ref.q_d
-        odx, ody, odz = ref.omega_d_rad_s
-        adx, ady, adz = ref.omegadot_d_rad_s2
-        lx, ly, lz = self.lam
-
-        if self._multiplicative:
-            # q_e = conj(q_d) * q, shortest path (eta >= 0).
-            ew_ = dw * qw + dx * qx + dy * qy + dz * qz
-            ex = dw * qx - dx * qw - dy * qz + dz * qy
-            ey = dw * qy + dx * qz - dy * qw - dz * qx
-            ez = dw * qz - dx * qy + dy * qx - dz * qw
-            if ew_ < 0.0:
-                ew_, ex, ey, ez = -ew_, -ex, -ey, -ez
-            # R(q_e)^T v = conj(q_e) v q_e: desired-frame vectors in the body frame.
-            rx, ry, rz = _rotate_inv(ew_, ex, ey, ez, odx, ody, odz)
-            bx, by, bz = _rotate_inv(ew_, ex, ey, ez, adx, ady, adz)
-            # e_w = omega - R^T omega_d
-            vx, vy, vz = wx - rx, wy - ry, wz - rz
-            # e_q' = 1/2 (eta I + [eps x]) e_w
-            tx = ew_ * vx + (ey * vz - ez * vy)
-            ty = ew_ * vy + (ez * vx - ex * vz)
-            tz = ew_ * vz + (ex * vy - ey * vx)
-            # a_ff = R^T omegadot_d - omega x (R^T omega_d) - 1/2 Lambda T(q_e) e_w
-            ax = bx - (wy * rz - wz * ry) - 0.5 * lx * tx
-            ay = by - (wz * rx - wx * rz) - 0.5 * ly * ty
-            az = bz - (wx * ry - wy * rx) - 0.5 * lz * tz
-            eqx, eqy, eqz = ex, ey, ez
-        else:
-            # Eq 18-19 as printed, vector parts; no sign fix (see the module docstring).
-            eqx, eqy, eqz = qx - dx, qy - dy, qz - dz
-            vx, vy, vz = wx - odx, wy - ody, wz - odz
-            # vec(S(Q) omega) = q0 omega + q x omega; vec(qdot_d) = 1/2 (q_d0 w_d + q_d x w_d)
-            sx = qw * wx + (qy * wz - qz * wy)
-            sy = qw * wy + (qz * wx - qx * wz)
-            sz = qw * wz + (qx * wy - qy * wx)
-            px = 0.5 * (dw * odx + (dy * odz - dz * ody))
-            py = 0.5 * (dw * ody + (dz * odx - dx * odz))
-            pz = 0.5 * (dw * odz + (dx * ody - dy * odx))
-            # eq 23: omegadot_d - 1/2 lambda S(Q) omega + lambda qdot_d
-            ax = adx - 0.5 * lx * sx + lx * px
-            ay = ady - 0.5 * ly * sy + ly * py
-            az = adz - 0.5 * lz * sz + lz * pz
-
-        # eq 17
-        s0 = vx + lx * eqx
-        s1 = vy + ly * eqy
-        s2 = vz + lz * eqz
-
+        qn = (q[0] * inv_n, q[1] * inv_n, q[2] * inv_n, q[3] * inv_n)
+        s0, s1, s2, ax, ay, az = self._terms(qn, omega_rad_s, ref, self.lam)
         jx, jy, jz = self.inertia
-        # Gyroscopic feed-forward [omega x] J omega (eq 23), then the z-independent torque.
+        # Gyroscopic feed-forward [omega x] J omega (eq 23), then the z-independent torque f.
         hx, hy, hz = jx * wx, jy * wy, jz * wz
         fx = (wy * hz - wz * hy) + jx * ax
         fy = (wz * hx - wx * hz) + jy * ay
         fz = (wx * hy - wy * hx) + jz * az
-
         tlx, tly, tlz = self.torque_limit_nm
         # z limited to what the torque limits leave after the feed-forward f
         z0, z1, z2, sat0, sat1, sat2 = self._corrective(
             s0, s1, s2, dt_s,
-            ((-tlx - fx) / jx, (tlx - fx) / jx),
-            ((-tly - fy) / jy, (tly - fy) / jy),
-            ((-tlz - fz) / jz, (tlz - fz) / jz),
+            ((-tlx - fx) / jx, (tlx - fx) / jx, (-tly - fy) / jy, (tly - fy) / jy,
+             (-tlz - fz) / jz, (tlz - fz) / jz),
         )  # fmt: skip
         nu = self._nu
         tau = (
@@ -326,7 +318,7 @@ class SuperTwistingController:
             (nu[0], nu[1], nu[2]),
             (z0, z1, z2),
             (sat0, sat1, sat2),
-            _angle_deg((qw, qx, qy, qz), ref.q_d),
+            _angle_deg(qn, ref.q_d),
         )
         return tau, status
 
