@@ -129,7 +129,7 @@ def test_design_writes_a_loadable_config_that_says_where_it_came_from(tmp_path: 
 
 def test_shipped_designed_config_is_the_designers_output() -> None:
     shipped = Path("configs/quanser_3dof_designed.toml").read_text()
-    assert shipped == design_cli.render(RIG, 0.95, 1.0)
+    assert shipped == design_cli.render(RIG, 0.86, 0.0)
 
 
 def test_settling_model_decreases_with_lambda_to_the_authority_bound() -> None:

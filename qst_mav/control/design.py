@@ -55,6 +55,13 @@ against 0.041 deg, stabilisation torque variation 75 against 68 N m.)
 **k2: eq 38-39 for L**, in the exact form of :mod:`qst_mav.control.gains`, with a margin:
 ``k2 = K2_MARGIN (3 L + 2 L^2 / k1^2)``.
 
+**T_p: the perturbation estimate's low-pass** (eq P3f of :mod:`qst_mav.control.sta`),
+``T_p = T_m + h / 2``: the estimate need not be faster than what the actuator can deliver
+(the motor lag and the hold), and a first difference of s at 1 / h passes the rate noise three
+times (gain 3 at the Nyquist frequency, 1 at DC) into the step; measured on the rig
+(docs/STA_NOISE.md): roll and pitch torque variation 22 -> 13 N m over the 20 s, the same
+settling, pulses and constant-disturbance error.
+
 The design is per axis on the decoupled double integrator (the feed-forward of eq 23 cancels
 the gyroscopic coupling); ``tests/test_gains_design.py`` flies the output in the closed loop
 (encoders, estimator, motor lag) and checks the settling it promised.
@@ -94,6 +101,7 @@ class Design:
     k4: Vec3
     predicted_settling_s: Vec3  # T(lambda) per axis
     lambda_auth: Vec3  # the largest lambda the authority allows per axis
+    perturbation_filter_s: float = 0.0  # T_p of eq P3f: T_m + h / 2
 
 
 def reaching(lam: float, a: float, theta0: float) -> tuple[float, float]:
@@ -226,9 +234,8 @@ def design(
             )
         lam = max(lam, _smallest_lambda(settling_s, acc[i], theta[i], eps, auth[i]))
     pred = [settling(lam, a, th, eps) for a, th in zip(acc, theta, strict=True)]
-    return _gains(lam, inertia, disturbance_bound, lag_s, link_delay_s + period_s / 2.0)._replace(
-        pred, auth
-    )
+    g = _gains(lam, inertia, disturbance_bound, lag_s, link_delay_s + period_s / 2.0)
+    return g._replace(pred, auth, lag_s + period_s / 2.0)
 
 
 def _gains(
@@ -254,6 +261,6 @@ class _Gains:
     k3: Vec3
     k4: Vec3
 
-    def _replace(self, pred: Sequence[float], auth: Sequence[float]) -> Design:
+    def _replace(self, pred: Sequence[float], auth: Sequence[float], t_p: float) -> Design:
         lam = (self.lam, self.lam, self.lam)
-        return Design(lam, self.k1, self.k2, self.k3, self.k4, _v(pred), _v(auth))
+        return Design(lam, self.k1, self.k2, self.k3, self.k4, _v(pred), _v(auth), t_p)

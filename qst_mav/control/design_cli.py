@@ -35,6 +35,7 @@ def changes_of(d: design.Design, bound: float) -> dict[str, Any]:
         "controller.k3": _r(d.k3),
         "controller.k4": _r(d.k4),
         "controller.perturbation_bound": [bound] * 3,
+        "controller.perturbation_filter_s": float(f"{d.perturbation_filter_s:.4g}"),
     }
 
 
@@ -47,7 +48,7 @@ def header(
         [
             "# Produced by the gain designer (qst_mav/control/design.py):",
             f"#   qst-mav gains {source} --design --settling-s {settling_s:g} "
-            f"--disturbance-bound {bound:g}",
+            f"--disturbance-bound {bound:g} --link-delay-s {link_delay_s:g}",
             "# Rules (pydoc qst_mav.control.design): lambda the smallest that settles (2 %) in "
             "S from",
             "# experiment.initial_attitude within the torque authority (reaching at the limit, "
@@ -58,7 +59,9 @@ def header(
             f"{design.ZETA_MIN}))^2) keeping a {design.PM_MIN_DEG:g} deg phase margin",
             f"# with a {link_delay_s * 1e3:g} ms round trip, the motor lag and h / 2; "
             f"k1 = 2 lambda sqrt({design.RATE_NOISE_RAD_S} rad/s),",
-            f"# the rate noise; k2 = {design.K2_MARGIN} (3 L + 2 L^2 / k1^2), eq 38-39 exact.",
+            f"# the rate noise; k2 = {design.K2_MARGIN} (3 L + 2 L^2 / k1^2), eq 38-39 exact;",
+            f"# perturbation_filter_s = T_m + h / 2 = {d.perturbation_filter_s * 1e3:.3g} ms "
+            "(eq P3f).",
             f"# Predicted settling per axis (roll, pitch, yaw): {pred} s.",
             "",
         ]

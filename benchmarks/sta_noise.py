@@ -1,0 +1,74 @@
+"""Where the super-twisting law's torque activity and its constant-disturbance error come from
+(docs/STA_NOISE.md): the comparison's runs (``qst_mav.compare``) with one thing changed.
+
+    .venv/bin/python benchmarks/sta_noise.py [--controllers NAME,...] [--seeds N]
+        [--scenario constant] [--set SECTION.KEY=JSON ...]
+
+For each controller (``qst-mav compare`` names, variants ``KIND@CONFIG`` included) and seed,
+flies SCENARIO as the comparison does, and again with each ``--set`` change applied to both
+sides (e.g. ``disturbance.constant_nm=[0,0,0]``, ``sensors.encoder_counts_per_rev=1000000``),
+and prints per run: the steady error (largest error over the last 2 s), the mean error over
+the last 2 s, the torque total variation over the run and over its last 10 s per axis, and
+the RMS of the sliding variable s over the last 10 s (rad/s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import numpy as np
+
+from qst_mav.compare import metrics, runs
+from qst_mav.experiments import inprocess
+from qst_mav.experiments import metrics as em
+
+
+def _fly(task: runs.Task, extra: dict[str, object]) -> dict[str, object]:
+    spec = runs.spec_of(task.scenario, task.seed, task.duration_s)
+    spec = dataclasses.replace(
+        spec,
+        changes={**spec.changes, **extra},
+        plant_changes={**spec.plant_changes, **extra} if spec.plant_changes else {},
+    )
+    cfg, vehicle = runs.configs(task, spec)
+    tr = inprocess.run(
+        cfg,
+        reference_spec=spec.reference,
+        initial_q=spec.initial_q,
+        duration_s=task.duration_s,
+        seed=task.seed,
+        plant_cfg=vehicle,
+        link=spec.link,
+    ).trace
+    row = metrics.row(tr, vehicle, spec)
+    late = tr.t_s >= tr.t_s[-1] - 10.0
+    return {
+        "steady_error_deg": round(row["steady_error_deg"], 4),
+        "final_error_deg": round(row["final_error_deg"], 4),
+        "tv_nm": round(row["torque_tv_nm"], 1),
+        "tv_last10s_nm": [round(x, 2) for x in em.total_variation(tr.tau_nm[late])],
+        "s_rms_last10s": [round(float(x), 5) for x in np.sqrt(np.mean(tr.s[late] ** 2, axis=0))],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--controllers", default="sta-designed,px4-cascade,lqr")
+    p.add_argument("--scenario", default="constant")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=JSON")
+    a = p.parse_args(argv)
+    variants = [{}] + [dict([(k, json.loads(v))]) for k, v in (s.split("=", 1) for s in a.set)]
+    for name in a.controllers.split(","):
+        for seed in range(a.seeds):
+            task = runs.Task(name, a.scenario, seed, 20.0)
+            for extra in variants:
+                out = {"controller": name, "seed": seed, "change": extra, **_fly(task, extra)}
+                print(json.dumps(out), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
