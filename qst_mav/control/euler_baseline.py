@@ -110,18 +110,8 @@ class EulerSuperTwistingController:
         check_update_inputs(omega_rad_s, dt_s)
         qn = quat.normalize(q)  # raises on zero / NaN
         eta = quat.to_euler(qn)
-        eta_d = quat.to_euler(ref.q_d)
         deta = body_to_euler_rates(eta[0], eta[1], omega_rad_s)
-        deta_d = body_to_euler_rates(eta_d[0], eta_d[1], ref.omega_d_rad_s)
-        # eta''_d = W(eta_d)^-1 (omegadot_d - W'(eta_d, eta'_d) eta'_d)
-        wdot_d = euler_accels_to_body(eta_d[0], eta_d[1], *deta_d, 0.0, 0.0, 0.0)
-        od = ref.omegadot_d_rad_s2
-        dde_d = body_to_euler_rates(
-            eta_d[0], eta_d[1], (od[0] - wdot_d[0], od[1] - wdot_d[1], od[2] - wdot_d[2])
-        )
-        e = tuple(_wrap(a - b) for a, b in zip(eta, eta_d, strict=True))
-        de = tuple(a - b for a, b in zip(deta, deta_d, strict=True))
-        s = tuple(de[i] + self.lam[i] * e[i] for i in range(3))
+        de, dde_d, s = self._errors(eta, deta, ref)
         z: list[float] = []
         nu_next: list[float] = []
         sp = self._s_prev if self._s_prev is not None else s
@@ -137,8 +127,42 @@ class EulerSuperTwistingController:
         self._s_prev, self._z_prev = s, z
         dd = [dde_d[i] - self.lam[i] * de[i] + z[i] for i in range(3)]
         wdot_cmd = euler_accels_to_body(eta[0], eta[1], *deta, dd[0], dd[1], dd[2])
+        tau, sat = self._torque(omega_rad_s, wdot_cmd)
+        if self.anti_windup:
+            if any(sat):
+                nu_next = list(self._nu)
+            m = self.nu_max
+            nu_next = [m if x > m else -m if x < -m else x for x in nu_next]
+        self._nu = nu_next
+        status = ControlStatus(
+            (s[0], s[1], s[2]),
+            (nu_next[0], nu_next[1], nu_next[2]),
+            (z[0], z[1], z[2]),
+            (sat[0], sat[1], sat[2]),
+            quat.angle_between(qn, ref.q_d) * RAD2DEG,
+        )
+        return tau, status
+
+    def _errors(
+        self, eta: Vec3, deta: Vec3, ref: RefSample
+    ) -> tuple[tuple[float, ...], Vec3, tuple[float, ...]]:
+        """The Euler-rate error, the reference's Euler acceleration and the sliding variable."""
+        eta_d = quat.to_euler(ref.q_d)
+        deta_d = body_to_euler_rates(eta_d[0], eta_d[1], ref.omega_d_rad_s)
+        # eta''_d = W(eta_d)^-1 (omegadot_d - W'(eta_d, eta'_d) eta'_d)
+        wdot_d = euler_accels_to_body(eta_d[0], eta_d[1], *deta_d, 0.0, 0.0, 0.0)
+        od = ref.omegadot_d_rad_s2
+        dde_d = body_to_euler_rates(
+            eta_d[0], eta_d[1], (od[0] - wdot_d[0], od[1] - wdot_d[1], od[2] - wdot_d[2])
+        )
+        e = tuple(_wrap(a - b) for a, b in zip(eta, eta_d, strict=True))
+        de = tuple(a - b for a, b in zip(deta, deta_d, strict=True))
+        s = tuple(de[i] + self.lam[i] * e[i] for i in range(3))
+        return de, dde_d, s
+
+    def _torque(self, w: Vec3, wdot_cmd: Vec3) -> tuple[Vec3, list[bool]]:
+        """``[omega x] J omega + J omegadot_cmd``, clipped per axis (NaN -> 0, saturated)."""
         J = self.inertia
-        w = omega_rad_s
         g = quat.cross(w, (J[0] * w[0], J[1] * w[1], J[2] * w[2]))
         tau: list[float] = []
         sat: list[bool] = []
@@ -154,17 +178,4 @@ class EulerSuperTwistingController:
             else:
                 tau.append(t)
                 sat.append(False)
-        if self.anti_windup:
-            if any(sat):
-                nu_next = list(self._nu)
-            m = self.nu_max
-            nu_next = [m if x > m else -m if x < -m else x for x in nu_next]
-        self._nu = nu_next
-        status = ControlStatus(
-            (s[0], s[1], s[2]),
-            (nu_next[0], nu_next[1], nu_next[2]),
-            (z[0], z[1], z[2]),
-            (sat[0], sat[1], sat[2]),
-            quat.angle_between(qn, ref.q_d) * RAD2DEG,
-        )
-        return (tau[0], tau[1], tau[2]), status
+        return (tau[0], tau[1], tau[2]), sat

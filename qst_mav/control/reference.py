@@ -309,13 +309,26 @@ def load_sequence(path: str | Path) -> Sequence:
     ``roll_deg``, ``pitch_deg``, ``yaw_deg`` or ``q = [w, x, y, z]``.
     """
     p = Path(path)
+    times: list[float] = []
+    qs: list[Quat] = []
+    for i, row in enumerate(_read_rows(p)):
+        t, q = _waypoint(row, f"reference file {p}: point {i + 1}")
+        times.append(t)
+        qs.append(q)
+    try:
+        return Sequence(tuple(times), tuple(qs))
+    except ValueError as exc:
+        raise ValueError(f"reference file {p}: {exc}") from None
+
+
+def _read_rows(p: Path) -> list[dict[str, object]]:
+    """The waypoint rows of a reference file (load_sequence's formats), as dicts."""
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ValueError(f"reference file {p}: cannot read: {exc.strerror or exc}") from None
     except UnicodeDecodeError as exc:
         raise ValueError(f"reference file {p}: not UTF-8 text at byte offset {exc.start}") from None
-    rows: list[dict[str, object]]
     if p.suffix.lower() == ".toml":
         try:
             data = tomllib.loads(text)
@@ -324,48 +337,42 @@ def load_sequence(path: str | Path) -> Sequence:
         pts = data.get("point")
         if not isinstance(pts, list) or not pts:
             raise ValueError(f"reference file {p}: expected an array of tables [[point]]")
-        rows = [dict(x) if isinstance(x, dict) else {} for x in pts]
-    elif p.suffix.lower() == ".csv":
+        return [dict(x) if isinstance(x, dict) else {} for x in pts]
+    if p.suffix.lower() == ".csv":
         lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-        reader = csv.DictReader(lines)
-        rows = [dict(r) for r in reader]
+        rows = [dict(r) for r in csv.DictReader(lines)]
         if not rows:
             raise ValueError(f"reference file {p}: no data rows under the header")
-    else:
-        raise ValueError(f"reference file {p}: expected a .csv or .toml file")
-    times: list[float] = []
-    qs: list[Quat] = []
-    for i, row in enumerate(rows):
-        where = f"reference file {p}: point {i + 1}"
+        return rows
+    raise ValueError(f"reference file {p}: expected a .csv or .toml file")
 
-        def num(key: str, row: dict[str, object] = row, where: str = where) -> float:
-            v = row.get(key)
-            if v is None or v == "":
-                raise ValueError(f"{where}: missing {key!r}")
-            try:
-                x = float(v)  # type: ignore[arg-type]
-            except (TypeError, ValueError):
-                raise ValueError(f"{where}: {key} = {v!r} is not a number") from None
-            if not math.isfinite(x):
-                raise ValueError(f"{where}: {key} = {v!r} is not finite")
-            return x
 
-        times.append(num("t_s"))
-        if "q" in row:
-            qv = row["q"]
-            if not isinstance(qv, list) or len(qv) != 4:
-                raise ValueError(f"{where}: q must be an array of 4 numbers [w, x, y, z]")
-            qs.append(_unit(qv, where))
-        elif "q_w" in row:
-            qs.append(_unit((num("q_w"), num("q_x"), num("q_y"), num("q_z")), where))
-        elif "roll_deg" in row:
-            qs.append(_euler_deg(num("roll_deg"), num("pitch_deg"), num("yaw_deg")))
-        else:
-            raise ValueError(f"{where}: give roll_deg, pitch_deg, yaw_deg or a quaternion")
-    try:
-        return Sequence(tuple(times), tuple(qs))
-    except ValueError as exc:
-        raise ValueError(f"reference file {p}: {exc}") from None
+def _waypoint(row: dict[str, object], where: str) -> tuple[float, Quat]:
+    """One row's (t_s, attitude); ValueError naming ``where`` for a missing or bad field."""
+
+    def num(key: str) -> float:
+        v = row.get(key)
+        if v is None or v == "":
+            raise ValueError(f"{where}: missing {key!r}")
+        try:
+            x = float(v)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: {key} = {v!r} is not a number") from None
+        if not math.isfinite(x):
+            raise ValueError(f"{where}: {key} = {v!r} is not finite")
+        return x
+
+    t = num("t_s")
+    if "q" in row:
+        qv = row["q"]
+        if not isinstance(qv, list) or len(qv) != 4:
+            raise ValueError(f"{where}: q must be an array of 4 numbers [w, x, y, z]")
+        return t, _unit(qv, where)
+    if "q_w" in row:
+        return t, _unit((num("q_w"), num("q_x"), num("q_y"), num("q_z")), where)
+    if "roll_deg" in row:
+        return t, _euler_deg(num("roll_deg"), num("pitch_deg"), num("yaw_deg"))
+    raise ValueError(f"{where}: give roll_deg, pitch_deg, yaw_deg or a quaternion")
 
 
 def parse_reference(spec: str, cfg: Config | None = None) -> Reference:

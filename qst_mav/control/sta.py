@@ -73,6 +73,15 @@ lag's mean output over the interval, ``a_bar = z_{k-1} + (a_{k-1} - z_{k-1}) (T_
 (1 - exp(-h / T_m))``, a the lag's state (``lag``; in z units, the feed-forward's own lag
 neglected)                                                                            (P3')
 
+The first difference in (P3) passes the noise of s with gain 1 / h per sample (3 at the
+Nyquist frequency against 1 at DC), and p^ must not be faster than the actuator can cancel
+anyway; so the controller may low-pass it (``perturbation_filter_s`` = T_p, the designer's
+T_p = T_m + h / 2), with DC gain 1 so a constant p is still reconstructed exactly::
+
+    p~_k = p~_{k-1} + alpha (p^_k - p~_{k-1}),   alpha = 1 - exp(-h / T_p)            (P3f)
+
+and p~ takes the place of p^ below (:func:`proper_step_p`; T_p = 0 is (P3) itself).
+
 Substituting (P2) into (P1) with x1_{k+1} = sigma::
 
     (1 + h k3 + h^2 k4) sigma + h k1 |sigma|^(1/2) sign(sigma) + h^2 k2 sign(sigma) = w   (P4)
@@ -97,8 +106,13 @@ Properties (each checked in tests/test_sta_proper.py):
   to within L h from the last one).
 - No discretization chattering: the same monotone closed form as (I).
 
-The price is in (P3): p^ is a first difference of the measured s, so noise in s also reaches
-z through p^. Measured on the rig model (docs/EXPERIMENTS.md, "Discretizations compared";
+Where the noise goes (measured: docs/STA_NOISE.md). The step makes the predicted s equal
+sigma, so ``z = (sigma - s) / h - p^`` exactly: where sigma is pressed to 0 (case 1, and where
+k1 |sigma|^(1/2) dominates b sigma) it is deadbeat, gain 1 / h on s and on its first
+difference; on the rig the sign integral's switching (h k2 a step) with the motor lag and the
+hold is the larger part of the torque activity at rest, even with ideal sensors. The price is
+in (P3): p^ is a first difference of the measured s, so noise in s also reaches z through p^
+(hence P3f). Measured on the rig model (docs/EXPERIMENTS.md, "Discretizations compared";
 ``benchmarks/discretizations.py``), tuned gains, 0.1 N m on every axis: implicit 0.71 deg,
 proper 0.07 deg (the offset gone, the rest encoder noise), torque total variation over 20 s
 71-96 against 84-110 N m. Most of the noise enters through k1 |s|^(1/2) (local gain k1 / (2

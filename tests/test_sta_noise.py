@@ -1,0 +1,91 @@
+"""The proper step's perturbation estimate low-passed (eq P3f, ``perturbation_filter_s``).
+
+One axis of a rigid body (roll, small angles, the others held at zero) under the controller
+at h = 4 ms, integrated exactly over each zero-order-hold interval; the rate it is given is
+the true rate plus seeded Gaussian noise of the rig's estimate (0.009 rad/s RMS,
+qst_mav.control.design.RATE_NOISE_RAD_S).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qst_mav import config, quat
+from qst_mav.control.factory import controller_from_config
+from qst_mav.control.reference import Hold
+from qst_mav.control.supertwisting import SuperTwistingController
+from qst_mav.experiments import configfile
+
+H = 0.004
+J = (0.0552, 0.0552, 0.110)
+LIMITS = (1.1225, 1.1225, 0.3456)
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+DESIGNED = config.load(CONFIGS / "quanser_3dof_designed.toml")
+
+
+def _controller(t_p: float, k2: float = 1e-3) -> SuperTwistingController:
+    c = DESIGNED.controller
+    return SuperTwistingController(
+        J, c.lambda_, c.k1, (k2, k2, k2), LIMITS, discretization="proper",
+        k3=c.k3, k4=c.k4, perturbation_filter_s=t_p,
+    )  # fmt: skip
+
+
+def _fly(
+    c: SuperTwistingController, d_nm: float, noise: float, n: int, theta0: float = 0.05
+) -> tuple[np.ndarray, np.ndarray]:
+    """n steps from roll theta0 at rest under the disturbance d_nm; returns (s, tau) of roll."""
+    rng = np.random.default_rng(7)
+    th, w = theta0, 0.0
+    ref = Hold().sample(0.0)
+    ss, taus = [], []
+    for _ in range(n):
+        meas = w + noise * float(rng.standard_normal())
+        tau, st = c.update(quat.from_euler(th, 0.0, 0.0), (meas, 0.0, 0.0), ref, H)
+        acc = (tau[0] + d_nm) / J[0]
+        th, w = th + H * w + 0.5 * H * H * acc, w + H * acc
+        ss.append(st.s[0])
+        taus.append(tau[0])
+    return np.array(ss), np.array(taus)
+
+
+@pytest.mark.parametrize("t_p", [0.0, 0.0068, 0.03])
+@pytest.mark.parametrize("d_nm", [0.05, -0.1])
+def test_filtered_estimate_still_rejects_a_constant_disturbance_exactly(t_p, d_nm):
+    s, _ = _fly(_controller(t_p), d_nm, 0.0, 3000)
+    assert np.max(np.abs(s[-250:])) < 1e-9, (t_p, np.max(np.abs(s[-250:])))
+
+
+def test_filter_cuts_the_torque_noise_of_the_first_difference():
+    tv = {}
+    for t_p in (0.0, 0.0068):
+        _, tau = _fly(_controller(t_p), 0.05, 0.009, 2500)
+        tv[t_p] = float(np.sum(np.abs(np.diff(tau[-1000:]))))
+    # a first difference passes white noise with gain sqrt(2) (3 at Nyquist); the low-pass
+    # takes most of that out of the step
+    assert tv[0.0068] < 0.8 * tv[0.0], tv
+
+
+def test_filter_time_constant_is_checked_and_needs_proper():
+    with pytest.raises(ValueError, match="perturbation_filter_s"):
+        _controller(-1.0)
+    with pytest.raises(ValueError, match="perturbation_filter_s"):
+        _controller(math.nan)
+    # the config key is refused without the proper discretization
+    edited = configfile.edit(
+        configfile.read_raw(CONFIGS / "quanser_3dof_tuned.toml"),
+        {"controller.perturbation_filter_s": 0.01},
+    )
+    with pytest.raises(config.ConfigError, match="perturbation_filter_s"):
+        config.load_dict(edited)
+
+
+def test_designed_config_flies_the_filter_from_the_designer():
+    c = controller_from_config(DESIGNED)
+    assert isinstance(c, SuperTwistingController)
+    t_m, h = DESIGNED.actuators.time_constant_s, 1.0 / DESIGNED.controller.rate_hz
+    assert c.perturbation_filter_s == pytest.approx(t_m + h / 2.0, rel=1e-3)
