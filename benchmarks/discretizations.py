@@ -1,6 +1,6 @@
 """Discretizations compared on the rig model (docs/EXPERIMENTS.md, "Discretizations compared").
 
-Flies the in-process closed loop (the daemon's pipeline against ``sitl.plant``, encoders only,
+Flies the in-process closed loop (the daemon's pipeline against the SITL plant, encoders only,
 the attitude-only Kalman filter told the commanded torque) on a config for each discretization
 and prints, per run: settling (2 %) and final error from the paper's start, the torque total
 variation per axis over the 20 s and over its last 10 s (steady state, where only noise moves

@@ -13,7 +13,7 @@ import importlib
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "quat": ("qst_mav.quat_bench", "plain floats against numpy for single-quaternion math"),
     "controller": ("qst_mav.control.bench", "controller update cost, explicit vs implicit chatter"),
-    "plant": ("sitl.bench", "SITL plant steps/s in-process and lockstep over UDP"),
+    "plant": ("qst_mav.sitl.bench", "SITL plant steps/s in-process and lockstep over UDP"),
     "latency": ("qst_mav.latency_bench", "daemon vs SITL: processing/end-to-end latency, CPU"),
     "bridge": ("qst_mav.bridge.bench", "rig bridge cost per cycle; serial read-to-apply latency"),
     "loop": (

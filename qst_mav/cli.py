@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "gains": ("qst_mav.control.gains", "super-twisting gain conditions, gamma, T_r (eq 38-43)"),
     "run": ("qst_mav.daemon", "the companion daemon: fly a vehicle over MAVLink"),
     "demo": ("qst_mav.demo", "SITL + daemon: the paper's stabilisation test, plotted"),
-    "sitl": ("sitl.cli", "the bundled plant as a MAVLink vehicle (real time or lockstep)"),
+    "sitl": ("qst_mav.sitl.cli", "the bundled plant as a MAVLink vehicle (real time or lockstep)"),
     "experiment": ("qst_mav.experiments.cli", "the paper's four experiments, figures, metrics"),
     "compare": ("qst_mav.compare.cli", "controllers x scenarios x seeds: runs, summary, figures"),
     "bridge": ("qst_mav.bridge.cli", "the Quanser rig (or its simulation) on a serial line"),

@@ -61,7 +61,7 @@ def measure(
 ) -> dict[str, Any]:
     from qst_mav.experiments.configfile import derive
     from qst_mav.link.relay import UdpRelay, hop_ns
-    from sitl.harness import SitlProcess
+    from qst_mav.sitl.harness import SitlProcess
 
     cfg_path = work / "bench.toml"
     derive(

@@ -1,7 +1,7 @@
 """Estimator -> controller -> allocation, wired once.
 
 The daemon runs a :class:`ControlPipeline` on every attitude sample from the link; the in-process
-experiments run the very same object against ``sitl.plant``. It does no I/O and reads no clock:
+experiments run the very same object against the SITL plant. It does no I/O and reads no clock:
 time comes only from the samples' own (vehicle) timestamps, so a run is deterministic given its
 inputs.
 

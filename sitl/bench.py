@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 
 from qst_mav import cliargs, config
-from sitl.harness import MavClient, SitlProcess
-from sitl.plant import Plant
+from qst_mav.sitl.harness import MavClient, SitlProcess
+from qst_mav.sitl.plant import Plant
 
 CONFIGS = ("quanser_3dof", "free_body", "paper")
 

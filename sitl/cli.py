@@ -2,7 +2,7 @@
 
 Like PX4 SITL it also streams to 127.0.0.1:14550 (ground station) and 127.0.0.1:14540
 (offboard API) unless ``--no-px4-ports``, and answers the parameter protocol
-(:mod:`sitl.params`). The first line on stdout is ``listening on HOST:PORT`` (the real port
+(:mod:`qst_mav.sitl.params`). The first line on stdout is ``listening on HOST:PORT`` (the real port
 when ``--listen`` asks for port 0); events follow as ``t=SECONDS text`` lines and a counter
 summary at exit. Errors go to stderr: 2 for bad arguments, 3 when lockstep times out.
 """
@@ -23,8 +23,8 @@ from qst_mav.cliargs import UsageError
 from qst_mav.link import LinkError, open_signing
 from qst_mav.quat import Quat
 from qst_mav.signing import Signing
-from sitl.plant import Plant
-from sitl.vehicle import GroundTruthLog, LockstepTimeoutError, Vehicle
+from qst_mav.sitl.plant import Plant
+from qst_mav.sitl.vehicle import GroundTruthLog, LockstepTimeoutError, Vehicle
 
 DEFAULT_LISTEN = "127.0.0.1:14560"
 # Where PX4 SITL streams without being asked: a ground station (QGroundControl, MAVProxy) on

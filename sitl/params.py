@@ -29,7 +29,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.plant import Plant
+from qst_mav.sitl.plant import Plant
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,7 +59,7 @@ def _axis(plant: Plant, i: int, name: str) -> Param:
 
 
 def vehicle_params(vehicle: Any) -> list[Param]:
-    """The parameter table of a :class:`sitl.vehicle.Vehicle` (see the module docstring)."""
+    """The parameter table of a :class:`qst_mav.sitl.vehicle.Vehicle` (see the module docstring)."""
     plant: Plant = vehicle.plant
 
     def set_loss(v: float) -> None:

@@ -1,4 +1,4 @@
-"""The SITL vehicle: the :class:`sitl.plant.Plant` behind a MAVLink 2 UDP server.
+"""The SITL vehicle: the :class:`qst_mav.sitl.plant.Plant` behind a MAVLink 2 UDP server.
 
 One non-blocking UDP socket. Every peer that sent a valid MAVLink packet in the last
 :data:`PEER_TIMEOUT_S` seconds gets the streams, and so does each fixed ``--out`` address (for
@@ -45,8 +45,8 @@ from qst_mav.config import Config
 from qst_mav.framing import DatagramParsers, StreamMAVLink
 from qst_mav.samples import AttitudeSample, GyroSample
 from qst_mav.signing import Signing
-from sitl.params import ParamServer, vehicle_params
-from sitl.plant import LOG_COLUMNS, Plant
+from qst_mav.sitl.params import ParamServer, vehicle_params
+from qst_mav.sitl.plant import LOG_COLUMNS, Plant
 
 SYSTEM_ID = 1
 COMPONENT_ID = 1
@@ -111,7 +111,7 @@ def _u16(n: int) -> int:
 
 
 class GroundTruthLog:
-    """CSV of :data:`sitl.plant.LOG_COLUMNS`, one row per plant step, written in blocks."""
+    """CSV of :data:`qst_mav.sitl.plant.LOG_COLUMNS`, one row per plant step, written in blocks."""
 
     def __init__(self, path: str, block_rows: int = 2000) -> None:
         self._f = open(path, "w", encoding="ascii", newline="")  # noqa: SIM115 (closed in close)

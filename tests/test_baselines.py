@@ -23,7 +23,7 @@ from qst_mav.control.reference import RefSample, parse_reference
 from qst_mav.control.supertwisting import SuperTwistingController
 from qst_mav.experiments import inprocess, metrics
 from qst_mav.pipeline import ControlPipeline
-from sitl.harness import REPO_ROOT
+from qst_mav.sitl.harness import REPO_ROOT
 
 CONFIGS = REPO_ROOT / "configs"
 RIG_FILES = {

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from qst_mav import quat
-from sitl.harness import REPO_ROOT, SitlProcess
+from qst_mav.sitl.harness import REPO_ROOT, SitlProcess
 
 pytestmark = pytest.mark.slow
 

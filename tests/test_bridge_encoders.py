@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from qst_mav import config, quat
 from qst_mav.bridge.encoders import EncoderGeometry, GimbalRateFilter, body_rates_from_euler_rates
-from sitl.plant import attitude_from_encoder_counts, encoder_counts
+from qst_mav.sitl.plant import attitude_from_encoder_counts, encoder_counts
 
 N = 8192
 RES = 2 * math.pi / N

@@ -168,7 +168,7 @@ def test_an_ideal_link_changes_nothing_and_a_lossy_one_drops_its_share() -> None
 
 def test_plant_sine_disturbance_is_the_configured_sinusoid() -> None:
     from qst_mav import config
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
     raw = configfile.edit(
         configfile.read_raw(configfile.shipped_config("free_body")),

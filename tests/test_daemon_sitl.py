@@ -21,7 +21,7 @@ from qst_mav import config, quat
 from qst_mav.daemon import CSV_COLUMNS, SUMMARY_KEYS, run_daemon
 from qst_mav.link import LinkError
 from qst_mav.link.relay import UdpRelay
-from sitl.harness import REPO_ROOT, SitlProcess
+from qst_mav.sitl.harness import REPO_ROOT, SitlProcess
 
 pytestmark = pytest.mark.slow
 

@@ -12,7 +12,7 @@ import pytest
 
 from qst_mav.daemon import SUMMARY_KEYS
 from qst_mav.demo import check_convergence
-from sitl.harness import REPO_ROOT
+from qst_mav.sitl.harness import REPO_ROOT
 
 
 def test_convergence_rule():

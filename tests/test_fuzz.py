@@ -134,7 +134,7 @@ def test_output_checks_flag_nan_and_out_of_range() -> None:
 
 
 def test_log_check_flags_arming_voltage_and_growing_torque(tmp_path: Path) -> None:
-    from sitl.plant import LOG_COLUMNS
+    from qst_mav.sitl.plant import LOG_COLUMNS
 
     def write(rows: list[dict[str, float]]) -> Path:
         p = tmp_path / "log.csv"

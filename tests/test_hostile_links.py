@@ -26,7 +26,7 @@ from qst_mav.link import AttitudeTarget, open_signing
 from qst_mav.link.pymavlink_link import PymavlinkLink
 from qst_mav.samples import AttitudeSample
 from qst_mav.signing import timestamp_now
-from sitl.harness import MavClient, SitlProcess
+from qst_mav.sitl.harness import MavClient, SitlProcess
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -19,7 +19,7 @@ from qst_mav.daemon import Daemon, DaemonOptions
 from qst_mav.link import LinkError
 from qst_mav.link.mavsdk_link import MavsdkLink, mavsdk_url
 from qst_mav.pipeline import ControlPipeline
-from sitl.harness import REPO_ROOT, SitlProcess
+from qst_mav.sitl.harness import REPO_ROOT, SitlProcess
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
 

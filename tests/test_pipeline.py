@@ -273,7 +273,7 @@ def test_gate_never_lets_through_what_it_promises_to_reject(items):
 
 
 def _real_loop(seconds: float, seed: int) -> list[tuple[float, ...]]:
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
     plant = Plant.from_config(CFG, np.random.default_rng(seed))
     plant.set_state(CFG.experiment.initial_attitude, (0.0, 0.0, 0.0))
@@ -329,7 +329,7 @@ def test_estimator_hears_the_commanded_torque_and_when_none_is_applied():
 def test_torque_feedback_is_what_quiets_the_rig():
     """The same loop without the estimator's torque input, for the record: rates from the
     encoders alone leave a limit cycle of degrees (and outlier rejections)."""
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
     plant = Plant.from_config(CFG, np.random.default_rng(3))
     plant.set_state(CFG.experiment.initial_attitude, (0.0, 0.0, 0.0))

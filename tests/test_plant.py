@@ -18,7 +18,7 @@ from scipy.integrate import solve_ivp
 from qst_mav import quat
 from qst_mav.allocation import QuanserMixer, from_controls
 from qst_mav.config import Config, load_dict
-from sitl.plant import (
+from qst_mav.sitl.plant import (
     LOG_COLUMNS,
     OMEGA,
     BodyParams,
@@ -437,7 +437,7 @@ def test_log_row_has_the_contract_columns():
 
 def test_rk4_step_is_the_generic_rk4_of_f_bit_for_bit() -> None:
     """The written-out RK4 stages are the textbook form of ``f`` term for term."""
-    from sitl.plant import BodyParams, f, rk4_step
+    from qst_mav.sitl.plant import BodyParams, f, rk4_step
 
     def generic(x: tuple[float, ...], u: tuple[float, float, float], p: BodyParams, h: float):
         k1 = f(0.0, x, u, p)

@@ -92,7 +92,7 @@ def test_absolute_paths_rewrites_only_relative_path_options(tmp_path, monkeypatc
 
 
 def test_sitl_process_reads_the_callers_relative_config(tmp_path, monkeypatch):
-    from sitl.harness import SitlProcess
+    from qst_mav.sitl.harness import SitlProcess
 
     (tmp_path / "mine.toml").write_bytes(config.resolve_path("free_body").read_bytes())
     monkeypatch.chdir(tmp_path)
@@ -151,13 +151,15 @@ def _run(venv: Path, cwd: Path, *args: str, timeout: float = 120.0) -> subproces
 def test_the_installed_wheel_works_from_any_folder(wheel_venv, tmp_path):
     py = wheel_venv / "bin" / "python"
     where = subprocess.run(
-        [str(py), "-c", "import qst_mav, sitl; print(qst_mav.__file__, sitl.__file__)"],
+        [str(py), "-c", "import qst_mav.sitl as s; print(s.__file__)"],
         cwd=tmp_path,
         capture_output=True,
         text=True,
         check=True,
     ).stdout
     assert str(REPO) not in where and str(wheel_venv) in where  # not the checkout
+    top = subprocess.run([str(py), "-c", "import sitl"], cwd=tmp_path, capture_output=True)
+    assert top.returncode != 0, "the wheel must not install a top-level 'sitl' package"
     r = _run(wheel_venv, tmp_path, "gains", "quanser_3dof")
     assert r.returncode == 0, r.stderr
     assert "quanser_3dof.toml" in r.stdout

@@ -16,8 +16,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from qst_mav import quat
-from sitl.harness import REPO_ROOT, MavClient, SitlProcess
-from sitl.plant import LOG_COLUMNS
+from qst_mav.sitl.harness import REPO_ROOT, MavClient, SitlProcess
+from qst_mav.sitl.plant import LOG_COLUMNS
 
 CONFIGS = REPO_ROOT / "configs"
 FREE = str(CONFIGS / "free_body.toml")

@@ -19,7 +19,7 @@ from mavsdk.plugins.offboard import ActuatorControl, ActuatorControlGroup, Offbo
 from mavsdk.plugins.telemetry import Telemetry
 
 from qst_mav import quat
-from sitl.harness import REPO_ROOT, SitlProcess
+from qst_mav.sitl.harness import REPO_ROOT, SitlProcess
 
 FREE = str(REPO_ROOT / "configs" / "free_body.toml")
 RIG = str(REPO_ROOT / "configs" / "quanser_3dof.toml")

@@ -9,8 +9,8 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.cli import PX4_OUTS, stream_outs
-from sitl.harness import MavClient, SitlProcess
+from qst_mav.sitl.cli import PX4_OUTS, stream_outs
+from qst_mav.sitl.harness import MavClient, SitlProcess
 
 NAMES = ["COM_OF_LOSS_T", "QST_DIST_X", "QST_DIST_Y", "QST_DIST_Z", "QST_ATT_NOISE"]
 

@@ -27,7 +27,7 @@ from qst_mav.bridge.rig import RIG_KINDS, RigError, open_rig
 from qst_mav.bridge.serial_link import LinkError, SerialLink
 from qst_mav.bridge.vehicle import BridgeVehicle
 from qst_mav.cliargs import UsageError
-from sitl.cli import initial_attitude, load_signing_key
+from qst_mav.sitl.cli import initial_attitude, load_signing_key
 
 DEFAULT_CONFIG = "quanser_3dof"
 

@@ -9,7 +9,7 @@ therefore the ZYX Euler sequence
 
 with each angle ``sign * counts * 2 pi / counts_per_rev``; counts are zero where the encoders
 were reset (the rig level, nose on the yaw reference). The same order is used by the SITL plant
-(``sitl.plant.encoder_counts``), so the simulated and the real rig report alike.
+(``qst_mav.sitl.plant.encoder_counts``), so the simulated and the real rig report alike.
 
 Rates: the rig has no gyro. :class:`GimbalRateFilter` differentiates the three angles through
 Quanser's own second-order filter (``wc = 2 pi 20 rad/s``, ``zeta = 0.6``, the SETUP_LAB_HOVER

@@ -1,9 +1,9 @@
-"""The ``sim`` rig: the SITL plant (``sitl.plant.Plant``) behind the rig interface, in real time.
+"""The ``sim`` rig: the SITL plant behind the rig interface, in real time.
 
 The plant is stepped at ``cfg.plant.step_s`` up to the bridge clock whenever the rig is touched,
 with the voltages last written held over those steps (what a DAC does). Encoder reads report
 the plant's true ZYX gimbal angles quantized at ``cfg.sensors.encoder_counts_per_rev``
-(``sitl.plant.encoder_counts``, the same function the SITL vehicle uses) and multiplied by the
+(``encoder_counts``, the same function the SITL vehicle uses) and multiplied by the
 configured encoder signs, as the real encoders would report them; yaw counts are unwrapped so
 they count turns like a real incremental encoder. Voltages go in through
 ``Plant.command_voltages``, the same lag and Quanser forward model as the SITL's own actuators.
@@ -17,7 +17,7 @@ import numpy as np
 from qst_mav.bridge.rig import Clock, Counts3, EncoderReading, RigError, Volts4
 from qst_mav.config import Config, ConfigError
 from qst_mav.quat import Quat
-from sitl.plant import Plant, encoder_counts
+from qst_mav.sitl.plant import Plant, encoder_counts
 
 
 class SimRig:
@@ -50,7 +50,7 @@ class SimRig:
         self._last_yaw: int | None = None
         self._log = None
         if log_path is not None:
-            from sitl.vehicle import GroundTruthLog
+            from qst_mav.sitl.vehicle import GroundTruthLog
 
             try:
                 self._log = GroundTruthLog(log_path)

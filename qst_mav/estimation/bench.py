@@ -1,6 +1,6 @@
 """``qst-mav bench estimator``: rate estimators on the SITL plant, in both modes.
 
-The plant (``sitl.plant.Plant``, the rig's configuration by default) runs in-process, driven by
+The plant (``Plant``, the rig's configuration by default) runs in-process, driven by
 a multi-sine torque with a few sharp torque pulses on top and a weak PD centring on the true
 attitude that keeps pitch and roll inside the rig's +/-37.5 deg; yaw turns freely. The
 sensors are sampled at ``sensors.attitude_rate_hz`` (and ``imu_rate_hz``) and every method
@@ -119,7 +119,7 @@ def _torque_profile(cfg: Config, rng: np.random.Generator) -> Callable[[float], 
 
 def simulate(cfg: Config, *, gyro: bool, duration_s: float, seed: int) -> Run:
     """Run the SITL plant through the trajectory and record samples and truth."""
-    from sitl.plant import Plant  # the plant is the SITL's; imported only when benchmarking
+    from qst_mav.sitl.plant import Plant  # the plant is the SITL's; imported only when benchmarking
 
     sc = cfg.sensors
     if gyro:

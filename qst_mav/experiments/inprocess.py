@@ -1,5 +1,5 @@
 """The in-process transport: the daemon's :class:`~qst_mav.pipeline.ControlPipeline` against
-``sitl.plant.Plant`` in one loop, no sockets.
+``qst_mav.sitl.plant.Plant`` in one loop, no sockets.
 
 It runs the same stages as the MAVLink path (the SITL in lockstep and ``qst-mav run``), with the
 same sensor models and the same seed, in the same order: at each attitude period the vehicle
@@ -29,7 +29,7 @@ from qst_mav.quat import Quat, Vec3
 
 if TYPE_CHECKING:
     from qst_mav.experiments.runner import RunRequest
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
 Progress = Callable[[float], None]
 
@@ -44,7 +44,7 @@ class RunResult:
 
 
 class _Streams:
-    """The SITL's schedule of sensor messages on vehicle time (``sitl.vehicle``): HIGHRES_IMU,
+    """The SITL's schedule of sensor messages on vehicle time: HIGHRES_IMU,
     ATTITUDE_QUATERNION and ATTITUDE in that order within a step, each due every interval,
     with the rates the daemon asks for (``link.*_rate_hz``; IMU 0 = the vehicle's default)."""
 
@@ -263,7 +263,7 @@ def run(
     from ``cfg``. ``link`` puts :mod:`.netem`'s loss, delay and jitter between the two; without
     it every message arrives at once, as in lockstep.
     """
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
     root = np.random.default_rng(seed)
     vcfg = plant_cfg if plant_cfg is not None else cfg

@@ -1,7 +1,7 @@
 """The MAVLink transport: the SITL in lockstep over UDP, flown by the real daemon.
 
 ``qst-mav sitl --lockstep --armed --log truth.csv`` is started with
-:class:`sitl.harness.SitlProcess` and ``qst-mav run --arm --log DIR --summary`` as a second
+:class:`qst_mav.sitl.harness.SitlProcess` and ``qst-mav run --arm --log DIR --summary`` as a second
 subprocess against it, exactly as a user would run them. The trace joins the daemon's
 ``cycles.csv`` (reference, commanded torque, sliding variable, saturation) with the SITL's
 ground-truth log (true attitude and rates, applied torque, voltages, disturbance) on vehicle
@@ -87,7 +87,7 @@ def _cols(header: list[str], data: FloatArray, names: tuple[str, ...], path: Pat
 def initial_truth(cfg: Config, q0: tuple[float, ...], seed: int) -> dict[str, tuple[float, ...]]:
     """The plant's state at t = 0, which the ground-truth log (one row per step, after the
     step) has no row for: built by the plant itself, armed as the SITL arms it."""
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
     p = Plant.from_config(cfg, np.random.default_rng(seed))
     p.set_state((q0[0], q0[1], q0[2], q0[3]), cfg.plant.initial_rate_rad_s)
@@ -227,7 +227,7 @@ def _daemon_subprocess(
 def run(req: RunRequest, progress: Callable[[float], None]) -> RunResult:
     """Fly one run over MAVLink (see the module docstring); raw logs in
     ``work_dir/mavlink-CONTROLLER/``."""
-    from sitl.harness import SitlError, SitlProcess
+    from qst_mav.sitl.harness import SitlError, SitlProcess
 
     work = req.work_dir / f"mavlink-{req.controller}"
     work.mkdir(parents=True, exist_ok=True)
