@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from qst_mav import config
-from qst_mav.experiments import configfile, inprocess, metrics
+from qst_mav import config, configfile
+from qst_mav.experiments import inprocess, metrics
 
 DISCS = ("explicit", "implicit", "proper")
 

@@ -32,9 +32,7 @@ import math
 from dataclasses import dataclass
 
 from qst_mav.config import ActuatorConfig, actuator_torque_authority
-
-Vec3 = tuple[float, float, float]
-Volts4 = tuple[float, float, float, float]  # front, back, left, right
+from qst_mav.types import Vec3, Volts4
 
 
 def _clip(x: float, lo: float, hi: float) -> float:

@@ -24,8 +24,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from qst_mav.errors import QstMavError
 
-class UsageError(ValueError):
+
+class UsageError(QstMavError, ValueError):
     """A command-line value that cannot be used; the message names the option and the value."""
 
 

@@ -19,11 +19,13 @@ from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, TypeVar, get_args, get_origin, get_type_hints
 
+from qst_mav.errors import QstMavError
+
 DEG = math.pi / 180.0
 MAX_RUN_S = 3600.0  # longest experiment or demo flight (config and --duration), s
 
 
-class ConfigError(ValueError):
+class ConfigError(QstMavError, ValueError):
     """A configuration file that cannot be used; the message names the file and key."""
 
 

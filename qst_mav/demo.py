@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from qst_mav import cliargs, quat
+from qst_mav.errors import QstMavError
 
 if TYPE_CHECKING:
     from qst_mav.config import DisturbanceConfig
@@ -199,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
 
 
-class DemoError(RuntimeError):
+class DemoError(QstMavError, RuntimeError):
     pass
 
 
@@ -216,7 +217,7 @@ def _run(args: argparse.Namespace, console: Any) -> int:
     if args.config:
         cfg_path = cliargs.config_file(args.config)
     else:
-        from qst_mav.experiments.configfile import shipped_config
+        from qst_mav.configfile import shipped_config
 
         cfg_path = shipped_config("quanser_3dof")
     cfg = config.load(cfg_path)

@@ -59,7 +59,7 @@ def measure(
     work: Path,
     daemon_args: tuple[str, ...] = (),
 ) -> dict[str, Any]:
-    from qst_mav.experiments.configfile import derive
+    from qst_mav.configfile import derive
     from qst_mav.link.relay import UdpRelay, hop_ns
     from qst_mav.sitl.harness import SitlProcess
 
@@ -133,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
     if args.config:
         base = cliargs.config_file(args.config)
     else:
-        from qst_mav.experiments.configfile import shipped_config
+        from qst_mav.configfile import shipped_config
 
         base = shipped_config("quanser_3dof")
     from rich.console import Console

@@ -27,6 +27,7 @@ import numpy.typing as npt
 
 from qst_mav import cliargs, quat
 from qst_mav.daemon import CSV_COLUMNS
+from qst_mav.errors import QstMavError
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -42,7 +43,7 @@ COLORS = ("tab:blue", "tab:orange", "tab:green")
 TLOG_MAGIC = (0xFD, 0xFE)  # a .tlog entry: 8-byte timestamp, then a MAVLink 2 / 1 frame
 
 
-class PlotError(ValueError):
+class PlotError(QstMavError, ValueError):
     """A log that cannot be plotted; the message names the file and the reason."""
 
 

@@ -23,15 +23,13 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-Quat = tuple[float, float, float, float]
-Vec3 = tuple[float, float, float]
-Mat3 = tuple[Vec3, Vec3, Vec3]
-FloatArray = npt.NDArray[np.float64]
+from qst_mav.errors import QstMavError
+from qst_mav.types import FloatArray, Mat3, Quat, Vec3
 
 IDENTITY: Quat = (1.0, 0.0, 0.0, 0.0)
 
 
-class QuaternionError(ValueError):
+class QuaternionError(QstMavError, ValueError):
     """A quaternion that cannot be used: zero, NaN or infinite."""
 
 

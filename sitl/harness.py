@@ -24,18 +24,16 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from qst_mav import cliargs
+from qst_mav.errors import QstMavError
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
 
-
-class SitlError(RuntimeError):
+class SitlError(QstMavError, RuntimeError):
     """The SITL subprocess failed to start or died."""
 
 
@@ -58,7 +56,8 @@ class SitlProcess:
         if not px4_ports and "--no-px4-ports" not in self.args:
             self.args.append("--no-px4-ports")  # the suite's many SITLs: no traffic to nobody
         self.timeout_s = timeout_s
-        self.cwd = cwd if cwd is not None else REPO_ROOT
+        self.cwd = cwd  # None: the caller's; never the package folder, whose types.py would
+        # shadow the standard library's for `python -m`
         self.env = env
         self.python = python
         self.host = ""

@@ -50,8 +50,8 @@ import numpy as np
 from qst_mav import quat
 from qst_mav.allocation import QuanserMixer, RotorMixer, from_controls
 from qst_mav.config import Config, DisturbanceConfig, actuator_torque_authority
-from qst_mav.quat import Quat, Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
+from qst_mav.types import Quat, Vec3, Volts4
 
 G_M_S2 = 9.80665
 
@@ -60,7 +60,6 @@ Q = slice(0, 4)
 OMEGA = slice(4, 7)
 
 State = tuple[float, float, float, float, float, float, float]
-Volts4 = tuple[float, float, float, float]  # front, back, left, right
 
 LOG_COLUMNS: tuple[str, ...] = (
     "t_s",

@@ -42,6 +42,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from qst_mav import mavcmd, quat
 from qst_mav.config import Config
+from qst_mav.errors import QstMavError
 from qst_mav.framing import DatagramParsers, StreamMAVLink
 from qst_mav.samples import AttitudeSample, GyroSample
 from qst_mav.signing import Signing
@@ -80,7 +81,7 @@ SIM_STREAMS = (MSG_HIGHRES_IMU, MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE, MSG_ACTUA
 WALL_STREAMS = (MSG_HEARTBEAT, MSG_SYS_STATUS)
 
 
-class LockstepTimeoutError(RuntimeError):
+class LockstepTimeoutError(QstMavError, RuntimeError):
     """The controller stopped answering in lockstep mode."""
 
 

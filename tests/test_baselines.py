@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from support import REPO as REPO_ROOT
 
 from qst_mav import config, quat
 from qst_mav.config import Config, ConfigError
@@ -23,7 +24,6 @@ from qst_mav.control.reference import RefSample, parse_reference
 from qst_mav.control.supertwisting import SuperTwistingController
 from qst_mav.experiments import inprocess, metrics
 from qst_mav.pipeline import ControlPipeline
-from qst_mav.sitl.harness import REPO_ROOT
 
 CONFIGS = REPO_ROOT / "configs"
 RIG_FILES = {

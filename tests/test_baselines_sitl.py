@@ -13,9 +13,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from support import REPO as REPO_ROOT
 
 from qst_mav import quat
-from qst_mav.sitl.harness import REPO_ROOT, SitlProcess
+from qst_mav.sitl.harness import SitlProcess
 
 pytestmark = pytest.mark.slow
 

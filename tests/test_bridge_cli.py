@@ -8,9 +8,9 @@ import subprocess
 import sys
 
 import pytest
+from support import REPO as REPO_ROOT
 
 from qst_mav.bridge.cli import load_signing_key
-from qst_mav.bridge.harness import REPO_ROOT
 from qst_mav.cli import main
 
 

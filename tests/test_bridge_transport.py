@@ -6,8 +6,7 @@ import subprocess
 import sys
 
 import pytest
-
-from qst_mav.bridge.harness import REPO_ROOT
+from support import REPO as REPO_ROOT
 
 DURATION_S = 7.0
 

@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 from test_experiment_metrics import make_trace  # one synthetic-trace builder
 
-from qst_mav import config, quat
+from qst_mav import config, configfile, quat
 from qst_mav.cli import main
 from qst_mav.compare import campaign, engines, metrics, report
 from qst_mav.compare.runs import Task, configs, fly, run_task
 from qst_mav.compare.scenarios import SCENARIOS, Spec, spec_of
-from qst_mav.experiments import configfile, inprocess
+from qst_mav.experiments import inprocess
 from qst_mav.experiments.netem import LinkModel
 from qst_mav.experiments.trace import Trace
 

@@ -16,12 +16,13 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from support import REPO as REPO_ROOT
 
 from qst_mav import config, quat
 from qst_mav.daemon import CSV_COLUMNS, SUMMARY_KEYS, run_daemon
 from qst_mav.link import LinkError
 from qst_mav.link.relay import UdpRelay
-from qst_mav.sitl.harness import REPO_ROOT, SitlProcess
+from qst_mav.sitl.harness import SitlProcess
 
 pytestmark = pytest.mark.slow
 

@@ -9,10 +9,10 @@ import sys
 
 import numpy as np
 import pytest
+from support import REPO as REPO_ROOT
 
 from qst_mav.daemon import SUMMARY_KEYS
 from qst_mav.demo import check_convergence
-from qst_mav.sitl.harness import REPO_ROOT
 
 
 def test_convergence_rule():

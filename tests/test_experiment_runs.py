@@ -12,9 +12,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from qst_mav import config, quat
+from qst_mav import config, configfile, quat
 from qst_mav.cli import main
-from qst_mav.experiments import configfile, metrics, runner
+from qst_mav.experiments import metrics, runner
 from qst_mav.experiments.trace import read_csv
 
 COMMON_KEYS = {

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from qst_mav import cli, config
+from qst_mav import cli, config, configfile
 from qst_mav.control import design, design_cli, gains
-from qst_mav.experiments import configfile, inprocess, metrics
+from qst_mav.experiments import inprocess, metrics
 
 RIG = config.load("configs/quanser_3dof_tuned.toml")
 

@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from support import REPO as REPO_ROOT
 
 from qst_mav import config
 from qst_mav.control.reference import parse_reference
@@ -19,7 +20,7 @@ from qst_mav.daemon import Daemon, DaemonOptions
 from qst_mav.link import LinkError
 from qst_mav.link.mavsdk_link import MavsdkLink, mavsdk_url
 from qst_mav.pipeline import ControlPipeline
-from qst_mav.sitl.harness import REPO_ROOT, SitlProcess
+from qst_mav.sitl.harness import SitlProcess
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
 

@@ -17,7 +17,7 @@ from qst_mav import cliargs, config
 from qst_mav.cli import main
 from qst_mav.cliargs import UsageError
 from qst_mav.config import ConfigError
-from qst_mav.experiments.configfile import shipped_config
+from qst_mav.configfile import shipped_config
 
 REPO = Path(__file__).resolve().parent.parent
 

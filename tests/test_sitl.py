@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from support import REPO as REPO_ROOT
 
 from qst_mav import quat
-from qst_mav.sitl.harness import REPO_ROOT, MavClient, SitlProcess
+from qst_mav.sitl.harness import MavClient, SitlProcess
 from qst_mav.sitl.plant import LOG_COLUMNS
 
 CONFIGS = REPO_ROOT / "configs"

@@ -17,9 +17,10 @@ import pytest
 from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.plugins.offboard import ActuatorControl, ActuatorControlGroup, Offboard
 from mavsdk.plugins.telemetry import Telemetry
+from support import REPO as REPO_ROOT
 
 from qst_mav import quat
-from qst_mav.sitl.harness import REPO_ROOT, SitlProcess
+from qst_mav.sitl.harness import SitlProcess
 
 FREE = str(REPO_ROOT / "configs" / "free_body.toml")
 RIG = str(REPO_ROOT / "configs" / "quanser_3dof.toml")

@@ -16,9 +16,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from qst_mav import config, quat
+from qst_mav import config, configfile, quat
 from qst_mav.control import SuperTwistingController, sta
-from qst_mav.experiments import configfile, inprocess, metrics
+from qst_mav.experiments import inprocess, metrics
 
 H = 0.004
 INF = math.inf

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from qst_mav.errors import QstMavError
+
 BITS_PER_BYTE = 10  # 8N1
 HEADER_BYTES = 10
 CRC_BYTES = 2
@@ -66,7 +68,7 @@ def bridge_fixed_traffic() -> dict[int, float]:
     return {HEARTBEAT: 1.0, TIMESYNC: 1.0}
 
 
-class BudgetError(ValueError):
+class BudgetError(QstMavError, ValueError):
     """A baud rate that cannot carry even the fixed traffic."""
 
 

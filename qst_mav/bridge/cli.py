@@ -24,9 +24,10 @@ from types import FrameType
 from qst_mav import cliargs, config
 from qst_mav.bridge.budget import BudgetError
 from qst_mav.bridge.rig import RIG_KINDS, RigError, open_rig
-from qst_mav.bridge.serial_link import LinkError, SerialLink
+from qst_mav.bridge.serial_link import SerialLink
 from qst_mav.bridge.vehicle import BridgeVehicle
 from qst_mav.cliargs import UsageError
+from qst_mav.errors import LinkError
 from qst_mav.sitl.cli import initial_attitude, load_signing_key
 
 DEFAULT_CONFIG = "quanser_3dof"
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     if args.config is None:
-        from qst_mav.experiments.configfile import shipped_config
+        from qst_mav.configfile import shipped_config
 
         args.config = str(shipped_config(DEFAULT_CONFIG))
     cfg = config.load(args.config)

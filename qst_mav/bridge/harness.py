@@ -26,18 +26,19 @@ from types import TracebackType
 from typing import IO, Any
 
 from qst_mav import cliargs
+from qst_mav.errors import QstMavError
 
-REPO_ROOT = Path(__file__).resolve().parent.parent.parent
 
-
-class BridgeHarnessError(RuntimeError):
+class BridgeHarnessError(QstMavError, RuntimeError):
     """The relay or the bridge failed to start or died."""
 
 
 class _Child:
     """A subprocess whose first stdout line is awaited and whose later lines are kept."""
 
-    def __init__(self, name: str, argv: Sequence[str], cwd: Path, env: dict[str, str] | None):
+    def __init__(
+        self, name: str, argv: Sequence[str], cwd: Path | None, env: dict[str, str] | None
+    ):
         self.name = name
         self.argv = list(argv)
         self.cwd = cwd
@@ -161,7 +162,7 @@ class SimBridgePty:
         self.seed = seed
         self.bridge_args = cliargs.absolute_paths(bridge_args)
         self.timeout_s = timeout_s
-        self.cwd = Path(cwd) if cwd is not None else REPO_ROOT
+        self.cwd = Path(cwd) if cwd is not None else None  # None: the caller's folder
         self.env = env
         self.python = python
         self.device = ""  # the companion's end

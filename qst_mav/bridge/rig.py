@@ -14,16 +14,17 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from qst_mav.config import Config
+from qst_mav.errors import QstMavError
+from qst_mav.types import Volts4
 
 Counts3 = tuple[int, int, int]  # yaw, pitch, roll
-Volts4 = tuple[float, float, float, float]  # front, back, left, right
 Clock = Callable[[], float]
 
 SAFE_VOLTAGES: Volts4 = (0.0, 0.0, 0.0, 0.0)
 RIG_KINDS = ("quanser", "sim")
 
 
-class RigError(RuntimeError):
+class RigError(QstMavError, RuntimeError):
     """A rig that cannot be opened or used; the message says what to do."""
 
 

@@ -14,9 +14,7 @@ import errno
 import os
 from typing import Any
 
-
-class LinkError(RuntimeError):
-    """The serial device cannot be opened, or it went away."""
+from qst_mav.errors import LinkError
 
 
 class SerialLink:

@@ -15,11 +15,13 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from contextlib import contextmanager
 from typing import Any
 
+from qst_mav.errors import QstMavError
+
 ENGINES = ("local", "dask")
 Fn = Callable[[Any], Any]
 
 
-class EngineError(RuntimeError):
+class EngineError(QstMavError, RuntimeError):
     """An engine that cannot run (Dask not installed, a scheduler not reachable)."""
 
 

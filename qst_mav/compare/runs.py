@@ -14,11 +14,11 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from qst_mav import config
+from qst_mav import config, configfile
 from qst_mav.compare import metrics
 from qst_mav.compare.scenarios import SCENARIOS, Spec, spec_of
 from qst_mav.config import CONTROLLER_KINDS, Config, ConfigError, ControllerConfig
-from qst_mav.experiments import configfile, inprocess
+from qst_mav.experiments import inprocess
 from qst_mav.experiments.trace import Trace
 
 KEY_FIELDS = ("controller", "scenario", "seed", "duration_s")

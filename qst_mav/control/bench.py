@@ -24,13 +24,12 @@ from qst_mav import quat
 from qst_mav.control.euler_baseline import EulerSuperTwistingController
 from qst_mav.control.reference import Hold, RefSample, Sine
 from qst_mav.control.supertwisting import SuperTwistingController
+from qst_mav.types import Vec3
 
 J_RIG = (0.0552, 0.0552, 0.110)
 LAM, K1, K2 = (2.0, 2.0, 1.5), (200.0, 200.0, 150.0), (40.0, 50.0, 20.0)  # Table II
 RIG_LIMITS = (1.1225, 1.1225, 0.3456)
 PAPER_Q0 = quat.normalize((0.96, 0.2, 0.2, -0.1))
-
-Vec3 = tuple[float, float, float]
 
 
 def _step_body(q: quat.Quat, w: Vec3, tau: Vec3, h: float) -> tuple[quat.Quat, Vec3]:
@@ -62,8 +61,8 @@ def _states(n: int) -> list[tuple[quat.Quat, Vec3, RefSample]]:
 def _baselines() -> list[tuple[str, Any]]:
     """The other ``controller.kind`` laws with the gains of their shipped rig configs."""
     from qst_mav import config
+    from qst_mav.configfile import shipped_config
     from qst_mav.control.factory import controller_from_config
-    from qst_mav.experiments.configfile import shipped_config
 
     return [
         (f"{kind} (rig config)", controller_from_config(config.load(path)))

@@ -67,7 +67,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-Vec3 = tuple[float, float, float]
+from qst_mav.errors import QstMavError
+from qst_mav.types import Vec3
 
 RATE_NOISE_RAD_S = 0.009  # rate estimate RMS on the rig's encoders (docs/EXPERIMENTS.md)
 BETA = 0.9  # fraction of the authority the surface may ask for right after reaching
@@ -79,7 +80,7 @@ BAND = 0.02  # settling band, fraction of the initial error angle
 LAMBDA_MAX = 1000.0  # the config's upper bound on lambda
 
 
-class DesignError(ValueError):
+class DesignError(QstMavError, ValueError):
     """A target the rig cannot meet (the message is one line)."""
 
 

@@ -69,7 +69,7 @@ def render(
     cfg: Config, settling_s: float, bound: float, link_delay_s: float = design.LINK_DELAY_S
 ) -> str:
     """The designed configuration's TOML text (DesignError for a target beyond reach)."""
-    from qst_mav.experiments import configfile
+    from qst_mav import configfile
 
     d = design.design(
         cfg.plant.inertia_kg_m2,

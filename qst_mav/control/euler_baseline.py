@@ -41,11 +41,11 @@ from qst_mav.control import sta
 from qst_mav.control.checks import check_update_inputs
 from qst_mav.control.reference import RefSample, euler_accels_to_body
 from qst_mav.control.supertwisting import ControlStatus, Vec3, _vec3
+from qst_mav.types import Quat
 
 if TYPE_CHECKING:
     from qst_mav.config import Config
 
-Quat = tuple[float, float, float, float]
 TWO_PI = 2.0 * math.pi
 RAD2DEG = 180.0 / math.pi
 

@@ -69,12 +69,11 @@ from typing import TYPE_CHECKING
 
 from qst_mav.control import sta
 from qst_mav.control.reference import RefSample
+from qst_mav.types import Quat, Vec3
 
 if TYPE_CHECKING:
     from qst_mav.config import Config
 
-Vec3 = tuple[float, float, float]
-Quat = tuple[float, float, float, float]
 Bool3 = tuple[bool, bool, bool]
 
 RAD2DEG = 180.0 / math.pi

@@ -22,16 +22,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import numpy.typing as npt
 
 from qst_mav.experiments.inprocess import RunResult
 from qst_mav.experiments.trace import Trace
+from qst_mav.types import FloatArray
 
 if TYPE_CHECKING:
     from qst_mav.config import Config
     from qst_mav.experiments.runner import RunRequest
 
-FloatArray = npt.NDArray[np.float64]
 POLL_S = 0.2
 START_TIMEOUT_S = 30.0
 LOCKSTEP_TIMEOUT_S = 30.0

@@ -12,7 +12,7 @@
 The rig experiments default to ``configs/quanser_3dof_tuned.toml`` (the paper's k1 retuned for
 the rig's encoders; docs/EXPERIMENTS.md has the paper's own gains' numbers too).
 
-Each run derives its configuration from the user's (:mod:`.configfile`): the discretization
+Each run derives its configuration from the user's (:mod:`qst_mav.configfile`): the discretization
 asked for, the start attitude, no disturbance pulses except in ``robust``, and a stale-telemetry
 timeout long enough for lockstep (vehicle time stops while the SITL waits for a command, so a
 wall-clock timeout of 4 periods would fire on a busy machine and reset the estimator; the
@@ -33,9 +33,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from qst_mav import config, quat
+from qst_mav import config, configfile, quat
 from qst_mav.config import Config
-from qst_mav.experiments import configfile, figures, metrics
+from qst_mav.errors import QstMavError
+from qst_mav.experiments import figures, metrics
 from qst_mav.experiments.inprocess import RunResult
 from qst_mav.experiments.trace import Trace, write_csv
 from qst_mav.quat import Quat
@@ -55,7 +56,7 @@ TRANSPORTS: dict[str, str] = {
 }
 
 
-class TransportError(RuntimeError):
+class TransportError(QstMavError, RuntimeError):
     """A transport could not fly the run (a subprocess failed, a log is missing)."""
 
 

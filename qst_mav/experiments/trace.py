@@ -21,7 +21,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float64]
+from qst_mav.errors import QstMavError
+from qst_mav.types import FloatArray
+
 BoolArray = npt.NDArray[np.bool_]
 
 _GROUPS: dict[str, tuple[str, ...]] = {
@@ -40,7 +42,7 @@ _GROUPS: dict[str, tuple[str, ...]] = {
 _OPTIONAL = ("tau_applied_nm", "voltages_v", "d_nm")
 
 
-class TraceError(ValueError):
+class TraceError(QstMavError, ValueError):
     """A trace that cannot be used (wrong shapes, a missing column)."""
 
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
+from qst_mav.errors import LinkError
 from qst_mav.quat import Quat, Vec3
 
 if TYPE_CHECKING:
@@ -52,11 +53,6 @@ ATT_IGNORE_ROLL_RATE = 1
 ATT_IGNORE_PITCH_RATE = 2
 ATT_IGNORE_YAW_RATE = 4
 ATT_IGNORE_ATTITUDE = 128
-
-
-class LinkError(RuntimeError):
-    """The link cannot be used: no vehicle, a bad connection string, a refused handshake.
-    The message says what to check."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import IO, Any
 
 from qst_mav.cliargs import UsageError, translate_connection
+from qst_mav.errors import LinkError
 from qst_mav.monitor.telemetry import Telemetry
 
 # The monitor speaks as a ground station (pymavlink's and QGroundControl's ids).
@@ -38,10 +39,6 @@ LOG_GAP_S = 5.0
 DATAFLASH_SUFFIXES = (".bin", ".px4log")
 
 _TLOG_TIME = struct.Struct(">Q")
-
-
-class LinkError(RuntimeError):
-    """A connection that cannot be opened or used; the message names it and why."""
 
 
 def mavutil_v2() -> Any:

@@ -17,6 +17,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from qst_mav import config
 from qst_mav.config import Config, ConfigError
 
@@ -53,48 +55,22 @@ def edit(raw: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _scalar(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ValueError(f"cannot write the non-finite number {v!r} to TOML")
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_scalar(x) for x in v) + "]"
-    if isinstance(v, Mapping):
-        return "{ " + ", ".join(f"{k} = {_scalar(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+def _check_finite(node: Any, where: str) -> None:
+    if isinstance(node, float) and not math.isfinite(node):
+        raise ConfigError(f"{where}: cannot write the non-finite number {node!r} to TOML")
+    if isinstance(node, Mapping):
+        for k, v in node.items():
+            _check_finite(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(node, list | tuple):
+        for i, v in enumerate(node):
+            _check_finite(v, f"{where}[{i}]")
 
 
 def dumps(raw: Mapping[str, Any]) -> str:
-    """TOML text of a parsed configuration (tables of scalars, arrays and inline tables: all
-    a qst-mav configuration uses)."""
-    lines: list[str] = []
-
-    def table(prefix: str, node: Mapping[str, Any]) -> None:
-        plain = {k: v for k, v in node.items() if not isinstance(v, Mapping)}
-        if prefix and (plain or not node):
-            lines.append(f"[{prefix}]")
-        for k, v in plain.items():
-            if isinstance(v, list) and v and all(isinstance(x, Mapping) for x in v):
-                lines.append(f"{k} = [")
-                lines.extend(f"  {_scalar(x)}," for x in v)
-                lines.append("]")
-            else:
-                lines.append(f"{k} = {_scalar(v)}")
-        if plain:
-            lines.append("")
-        for k, v in node.items():
-            if isinstance(v, Mapping):
-                table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", raw)
-    return "\n".join(lines)
+    """TOML text of a parsed configuration (tomli-w: keys quoted and strings escaped as TOML
+    needs). A NaN or infinity is refused: the loader would refuse the file it makes."""
+    _check_finite(raw, "")
+    return tomli_w.dumps(raw)
 
 
 def derive(source: Path, changes: Mapping[str, Any], dest: Path) -> Config:
