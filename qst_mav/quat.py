@@ -12,7 +12,7 @@ permutation.
 
 Single quaternions are tuples of floats: at 1 kHz the controller calls these a few times per
 cycle, and tuple arithmetic is several times faster than 4-element numpy arrays (see
-``benchmarks/bench_quat.py`` and BENCHMARKS.md). Batched numpy versions carry a ``_batch``
+``qst-mav bench quat`` and BENCHMARKS.md). Batched numpy versions carry a ``_batch``
 suffix and take arrays of shape (N, 4) / (N, 3).
 """
 

@@ -135,6 +135,10 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["demo", "--tolerance-deg", "nan"], ("--tolerance-deg must be positive",)),
     (["demo", "--tolerance-deg", "-1"], ("--tolerance-deg",)),
     (["bench", "estimator", "--seed", "-1"], ("--seed must be >= 0",)),
+    (["bench", "monitor", "--rates", "1000,x"], ("--rates", "comma-separated numbers")),
+    (["bench", "monitor", "--rates", "0"], ("--rates", "must be > 0")),
+    (["bench", "discretizations", "--set", "controller.k1"], ("--set", "SECTION.KEY=JSON")),
+    (["bench", "discretizations", "--config", "LATIN1"], ("not UTF-8",)),
 ]  # fmt: skip
 
 

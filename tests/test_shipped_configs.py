@@ -5,6 +5,7 @@ folder."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -110,8 +111,23 @@ def wheel_venv(tmp_path_factory):
     interpreter's site-packages through a .pth file, which does not load the editable
     install's finder)."""
     root = tmp_path_factory.mktemp("wheel")
+    # Built from a copy of the tracked files: setuptools' build/ in the checkout would keep
+    # modules that have since moved, and they would ship in the wheel.
+    src = root / "src"
+    tracked = (
+        subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True)
+        .stdout.decode()
+        .split("\0")
+    )
+    for rel in filter(None, tracked):
+        dest = src / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if (REPO / rel).is_symlink():
+            dest.symlink_to(os.readlink(REPO / rel))
+        elif (REPO / rel).exists():  # deleted but not yet committed: not part of the tree
+            shutil.copy2(REPO / rel, dest)
     build = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(REPO), "-w", str(root)],
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(src), "-w", str(root)],
         capture_output=True,
         text=True,
         timeout=240,

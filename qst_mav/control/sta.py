@@ -99,7 +99,7 @@ Properties (each checked in tests/test_sta_proper.py):
 
 The price is in (P3): p^ is a first difference of the measured s, so noise in s also reaches
 z through p^. Measured on the rig model (docs/EXPERIMENTS.md, "Discretizations compared";
-``benchmarks/discretizations.py``), tuned gains, 0.1 N m on every axis: implicit 0.71 deg,
+``qst-mav bench discretizations``), tuned gains, 0.1 N m on every axis: implicit 0.71 deg,
 proper 0.07 deg (the offset gone, the rest encoder noise), torque total variation over 20 s
 71-96 against 84-110 N m. Most of the noise enters through k1 |s|^(1/2) (local gain k1 / (2
 |s|^(1/2)) at the noise level) and the sign integral (nu steps by h k2 whenever the noise flips

@@ -13,7 +13,7 @@ prints one JSON line per window. ``--record FILE.tlog`` writes everything receiv
 
 The receive loop (:mod:`qst_mav.monitor.source`) only counts and stores references per message;
 decoding for display happens on the refresh tick, four times a second between receive batches,
-while the socket's 4 MB buffer holds what arrives meanwhile (benchmarks/bench_monitor.py: no
+while the socket's 4 MB buffer holds what arrives meanwhile (`qst-mav bench monitor`: no
 loss up to 37,000 msgs/s with the dashboard drawing, against the 1 kHz it has to sustain).
 """
 

@@ -7,7 +7,7 @@ variation per axis over the 20 s and over its last 10 s (steady state, where onl
 the torque), the saturated fraction after 1.5 s, and the steady error under a constant
 disturbance on every axis. Every number comes from ``qst_mav.experiments.metrics``.
 
-    .venv/bin/python benchmarks/discretizations.py [--config FILE] [--disc D ...]
+    qst-mav bench discretizations [--config NAME|FILE] [--disc D ...]
         [--set SECTION.KEY=JSON ...]
 
 The runs are deterministic (the rig has no random source: encoder quantization is the noise),
@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from qst_mav import config, configfile
+from qst_mav.cliargs import UsageError
 from qst_mav.experiments import inprocess, metrics
 
 DISCS = ("explicit", "implicit", "proper")
@@ -59,15 +59,26 @@ def measure(raw: dict[str, Any], disc: str, changes: dict[str, Any], seed: int) 
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default="configs/quanser_3dof_tuned.toml")
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="quanser_3dof_tuned", help="a shipped name or a path")
     p.add_argument("--disc", action="append", choices=DISCS, help="default: all three")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON")
     p.add_argument("--seed", type=int, default=0)
-    a = p.parse_args(argv)
-    raw = configfile.read_raw(Path(a.config))
-    changes = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
+
+
+def _setting(text: str) -> tuple[str, Any]:
+    key, eq, value = text.partition("=")
+    try:
+        if not (eq and key):
+            raise ValueError("expected SECTION.KEY=JSON")
+        return key, json.loads(value)
+    except ValueError as exc:
+        raise UsageError(f"--set {text!r}: {exc}") from None
+
+
+def run(a: argparse.Namespace) -> int:
+    raw = configfile.read_raw(config.resolve_path(a.config))
+    changes = dict(_setting(t) for t in a.set)
     for disc in a.disc or DISCS:
         try:
             row = measure(raw, disc, changes, a.seed)
@@ -75,7 +86,3 @@ def main(argv: list[str] | None = None) -> int:
             row = {"discretization": disc, "error": str(exc)}
         print(json.dumps(row), flush=True)
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

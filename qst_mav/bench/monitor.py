@@ -1,6 +1,6 @@
 """How fast ``qst-mav monitor`` takes in MAVLink, with its dashboard drawing at 4 Hz.
 
-    python benchmarks/bench_monitor.py [--rates 1000,2000,5000,10000,20000] [--duration 3]
+    qst-mav bench monitor [--rates 1000,2000,5000,10000,20000] [--duration 3]
 
 Three numbers:
 
@@ -21,12 +21,14 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import math
 import multiprocessing as mp
 import os
 import socket
-import sys
 import time
 from typing import Any
+
+from qst_mav.cliargs import UsageError
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -155,13 +157,24 @@ def end_to_end(rate_hz: float, duration_s: float) -> dict[str, float]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def _rates(text: str) -> list[float]:
+    try:
+        rates = [float(r) for r in text.split(",")]
+    except ValueError:
+        raise UsageError(f"--rates {text!r}: comma-separated numbers") from None
+    if not all(math.isfinite(r) and r > 0 for r in rates):
+        raise UsageError(f"--rates {text!r}: each rate must be > 0")
+    return rates
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rates", default="1000,2000,5000,10000,20000", help="msgs/s, comma-separated")
     p.add_argument("--duration", type=float, default=3.0, help="seconds per rate")
     p.add_argument("--json", action="store_true")
-    args = p.parse_args(argv)
-    rates = [float(r) for r in args.rates.split(",")]
+
+
+def run(args: argparse.Namespace) -> int:
+    rates = _rates(args.rates)
     result: dict[str, Any] = {
         "per_message": per_message_us(),
         "frame_ms": frame_ms(),
@@ -186,7 +199,3 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['missing']:>8} {r['loss_percent']:>7.2f} {r['monitor_cpu_percent']:>6.0f}"
         )
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
