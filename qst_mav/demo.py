@@ -212,7 +212,7 @@ def _run(args: argparse.Namespace, console: Any) -> int:
     from qst_mav.daemon import Daemon, DaemonOptions, SignalStop, setup_logging
     from qst_mav.link import LinkError, open_link
     from qst_mav.pipeline import ControlPipeline
-    from qst_mav.sitl.harness import SitlError, SitlProcess
+    from qst_mav.sitl.process import SitlError, SitlProcess
 
     if args.config:
         cfg_path = cliargs.config_file(args.config)

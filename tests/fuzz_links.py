@@ -699,7 +699,7 @@ def fuzz_sitl(
 ) -> dict[str, Any]:
     import tempfile
 
-    from qst_mav.sitl.harness import SitlError
+    from qst_mav.sitl.process import SitlError
 
     t0 = time.monotonic()
     gen, v = FuzzGenerator(seed), Violations()
@@ -736,7 +736,8 @@ def _sitl_session(
     """One SITL process: capture, fuzz, final checks; fills ``run`` as it goes."""
     import socket
 
-    from qst_mav.sitl.harness import MavClient, SitlProcess
+    from qst_mav.sitl.process import SitlProcess
+    from qst_mav.testing.mavclient import MavClient
 
     socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(N_FUZZ_SOCKETS)]
     try:

@@ -16,7 +16,7 @@ import pytest
 from support import REPO as REPO_ROOT
 
 from qst_mav import quat
-from qst_mav.sitl.harness import SitlProcess
+from qst_mav.sitl.process import SitlProcess
 
 pytestmark = pytest.mark.slow
 

@@ -15,7 +15,7 @@ import pytest
 from support import REPO as REPO_ROOT
 
 from qst_mav import config, quat
-from qst_mav.bridge.harness import SimBridgePty
+from qst_mav.testing.bridge_pty import SimBridgePty
 
 # The rig with k1 retuned for its encoders (the experiments' rig default); the paper's own k1
 # chatters at the torque limits on 8192-count encoders (docs/EXPERIMENTS.md).

@@ -14,8 +14,8 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from qst_mav.bridge.harness import SimBridgePty
-from qst_mav.bridge.relay import PacedRelay
+from qst_mav.testing.bridge_pty import SimBridgePty
+from qst_mav.testing.paced_relay import PacedRelay
 
 CONFIG = "configs/quanser_3dof.toml"
 WATCHDOG_S = 0.1  # configs/quanser_3dof.toml [failsafe] watchdog_s

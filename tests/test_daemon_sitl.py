@@ -21,8 +21,8 @@ from support import REPO as REPO_ROOT
 from qst_mav import config, quat
 from qst_mav.daemon import CSV_COLUMNS, SUMMARY_KEYS, run_daemon
 from qst_mav.link import LinkError
-from qst_mav.link.relay import UdpRelay
-from qst_mav.sitl.harness import SitlProcess
+from qst_mav.sitl.process import SitlProcess
+from qst_mav.testing.udp_relay import UdpRelay
 
 pytestmark = pytest.mark.slow
 

@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 from qst_mav import config, quat
 from qst_mav.estimation import RateEstimate, RateEstimator
 from qst_mav.estimation.kalman import inv3, q_chain
-from qst_mav.estimation.truth import (
+from qst_mav.samples import AttitudeSample, GyroSample
+from qst_mav.testing.truth import (
     Truth,
     as_quat,
     as_vec3,
@@ -23,7 +24,6 @@ from qst_mav.estimation.truth import (
     multisine_truth,
     quantize_encoders,
 )
-from qst_mav.samples import AttitudeSample, GyroSample
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 COUNTS = 8192

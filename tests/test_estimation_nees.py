@@ -17,8 +17,8 @@ from scipy.stats import chi2
 
 from qst_mav import quat
 from qst_mav.estimation import RateEstimator
-from qst_mav.estimation.truth import as_quat, as_vec3, random_jerk_truth
 from qst_mav.samples import AttitudeSample, GyroSample
+from qst_mav.testing.truth import as_quat, as_vec3, random_jerk_truth
 
 RUNS = 50
 DT = 0.004

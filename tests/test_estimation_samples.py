@@ -13,7 +13,8 @@ from test_estimation import COUNTS, DT, GYRO_SIGMA, make  # one filter setup
 
 from qst_mav import quat
 from qst_mav.estimation import RateEstimator
-from qst_mav.estimation.truth import (
+from qst_mav.samples import AttitudeSample, GyroSample
+from qst_mav.testing.truth import (
     Truth,
     as_quat,
     as_vec3,
@@ -21,7 +22,6 @@ from qst_mav.estimation.truth import (
     multisine_truth,
     quantize_encoders,
 )
-from qst_mav.samples import AttitudeSample, GyroSample
 
 OMEGA, OMEGADOT = multisine_rate(
     amplitudes=[(1.2, 1.0, 1.5), (0.6, 0.5, 0.8)],

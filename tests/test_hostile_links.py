@@ -26,7 +26,8 @@ from qst_mav.link import AttitudeTarget, open_signing
 from qst_mav.link.pymavlink_link import PymavlinkLink
 from qst_mav.samples import AttitudeSample
 from qst_mav.signing import timestamp_now
-from qst_mav.sitl.harness import MavClient, SitlProcess
+from qst_mav.sitl.process import SitlProcess
+from qst_mav.testing.mavclient import MavClient
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -106,7 +107,7 @@ def test_hostile_command_parameters_are_denied_and_the_sitl_goes_on():
 def test_hostile_command_parameters_are_denied_by_the_bridge():
     from test_bridge_pty import Companion
 
-    from qst_mav.bridge.harness import SimBridgePty
+    from qst_mav.testing.bridge_pty import SimBridgePty
 
     with SimBridgePty("configs/quanser_3dof.toml", 921600) as bridge:
         comp = Companion(bridge)

@@ -20,7 +20,7 @@ from qst_mav.daemon import Daemon, DaemonOptions
 from qst_mav.link import LinkError
 from qst_mav.link.mavsdk_link import MavsdkLink, mavsdk_url
 from qst_mav.pipeline import ControlPipeline
-from qst_mav.sitl.harness import SitlProcess
+from qst_mav.sitl.process import SitlProcess
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(60)]
 

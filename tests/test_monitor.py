@@ -32,7 +32,7 @@ import pytest
 
 from qst_mav import config, quat
 from qst_mav.cli import main
-from qst_mav.sitl.harness import SitlProcess
+from qst_mav.sitl.process import SitlProcess
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "configs" / "quanser_3dof.toml"

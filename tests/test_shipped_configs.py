@@ -93,7 +93,7 @@ def test_absolute_paths_rewrites_only_relative_path_options(tmp_path, monkeypatc
 
 
 def test_sitl_process_reads_the_callers_relative_config(tmp_path, monkeypatch):
-    from qst_mav.sitl.harness import SitlProcess
+    from qst_mav.sitl.process import SitlProcess
 
     (tmp_path / "mine.toml").write_bytes(config.resolve_path("free_body").read_bytes())
     monkeypatch.chdir(tmp_path)

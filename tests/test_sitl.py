@@ -17,8 +17,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from support import REPO as REPO_ROOT
 
 from qst_mav import quat
-from qst_mav.sitl.harness import MavClient, SitlProcess
 from qst_mav.sitl.plant import LOG_COLUMNS
+from qst_mav.sitl.process import SitlProcess
+from qst_mav.testing.mavclient import MavClient
 
 CONFIGS = REPO_ROOT / "configs"
 FREE = str(CONFIGS / "free_body.toml")

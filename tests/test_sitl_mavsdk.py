@@ -20,7 +20,7 @@ from mavsdk.plugins.telemetry import Telemetry
 from support import REPO as REPO_ROOT
 
 from qst_mav import quat
-from qst_mav.sitl.harness import SitlProcess
+from qst_mav.sitl.process import SitlProcess
 
 FREE = str(REPO_ROOT / "configs" / "free_body.toml")
 RIG = str(REPO_ROOT / "configs" / "quanser_3dof.toml")

@@ -10,7 +10,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from qst_mav.sitl.cli import PX4_OUTS, stream_outs
-from qst_mav.sitl.harness import MavClient, SitlProcess
+from qst_mav.sitl.process import SitlProcess
+from qst_mav.testing.mavclient import MavClient
 
 NAMES = ["COM_OF_LOSS_T", "QST_DIST_X", "QST_DIST_Y", "QST_DIST_Z", "QST_ATT_NOISE"]
 

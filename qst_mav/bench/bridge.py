@@ -25,8 +25,8 @@ from pathlib import Path
 from typing import Any
 
 from qst_mav import config
-from qst_mav.bridge.harness import SimBridgePty
 from qst_mav.bridge.rig import SAFE_VOLTAGES, EncoderReading, Volts4
+from qst_mav.testing.bridge_pty import SimBridgePty
 
 CONFIG = config.resolve_path("quanser_3dof")
 Q0 = "0.96,0.2,0.2,-0.1"

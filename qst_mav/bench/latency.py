@@ -2,7 +2,7 @@
 
 Three processes, as in deployment: the SITL (real time, attitude streamed at ``--rate``), the
 daemon (``qst-mav run`` as a subprocess, exactly as a user starts it) and, in this process, a
-UDP relay between them (:class:`qst_mav.link.relay.UdpRelay`). Reported:
+UDP relay between them (:class:`qst_mav.testing.udp_relay.UdpRelay`). Reported:
 
 * processing latency p50/p99: the daemon's own ``latency_us`` (telemetry datagram read ->
   SET_ACTUATOR_CONTROL_TARGET handed to the kernel), from its summary;
@@ -60,8 +60,8 @@ def measure(
     daemon_args: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     from qst_mav.configfile import derive
-    from qst_mav.link.relay import UdpRelay, hop_ns
-    from qst_mav.sitl.harness import SitlProcess
+    from qst_mav.sitl.process import SitlProcess
+    from qst_mav.testing.udp_relay import UdpRelay, hop_ns
 
     cfg_path = work / "bench.toml"
     derive(

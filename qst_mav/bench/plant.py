@@ -13,8 +13,9 @@ from typing import Any
 import numpy as np
 
 from qst_mav import cliargs, config
-from qst_mav.sitl.harness import MavClient, SitlProcess
 from qst_mav.sitl.plant import Plant
+from qst_mav.sitl.process import SitlProcess
+from qst_mav.testing.mavclient import MavClient
 
 CONFIGS = ("quanser_3dof", "free_body", "paper")
 

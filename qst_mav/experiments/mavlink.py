@@ -1,7 +1,7 @@
 """The MAVLink transport: the SITL in lockstep over UDP, flown by the real daemon.
 
 ``qst-mav sitl --lockstep --armed --log truth.csv`` is started with
-:class:`qst_mav.sitl.harness.SitlProcess` and ``qst-mav run --arm --log DIR --summary`` as a second
+:class:`qst_mav.sitl.process.SitlProcess` and ``qst-mav run --arm --log DIR --summary`` as a second
 subprocess against it, exactly as a user would run them. The trace joins the daemon's
 ``cycles.csv`` (reference, commanded torque, sliding variable, saturation) with the SITL's
 ground-truth log (true attitude and rates, applied torque, voltages, disturbance) on vehicle
@@ -226,7 +226,7 @@ def _daemon_subprocess(
 def run(req: RunRequest, progress: Callable[[float], None]) -> RunResult:
     """Fly one run over MAVLink (see the module docstring); raw logs in
     ``work_dir/mavlink-CONTROLLER/``."""
-    from qst_mav.sitl.harness import SitlError, SitlProcess
+    from qst_mav.sitl.process import SitlError, SitlProcess
 
     work = req.work_dir / f"mavlink-{req.controller}"
     work.mkdir(parents=True, exist_ok=True)

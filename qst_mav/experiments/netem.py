@@ -1,7 +1,7 @@
 """A lossy, late link for the in-process transport, at the level of whole messages.
 
-What a UDP relay that drops, delays and jitters datagrams (``qst_mav.link.relay``) does to the
-loop, without sockets: every message sent at vehicle time ``t`` in either direction is
+What a UDP relay that drops, delays and jitters datagrams (``qst_mav.testing.udp_relay``) does to
+the loop, without sockets: every message sent at vehicle time ``t`` in either direction is
 dropped with probability ``loss``, else delivered at ``t + delay_s + U(0, jitter_s)`` (so
 jittered messages can overtake each other, as datagrams do). Deliveries happen on the plant's
 step grid (1 ms on the rig): a message is delivered at the first step at or after its time.

@@ -52,7 +52,7 @@ LOCKSTEP_STALE_TIMEOUT_S = 5.0
 TRANSPORTS: dict[str, str] = {
     "mavlink": "qst_mav.experiments.mavlink:run",
     "inprocess": "qst_mav.experiments.inprocess:run_request",
-    "serial": "qst_mav.bridge.transport:run",
+    "serial": "qst_mav.experiments.bridge_transport:run",
 }
 
 

@@ -1,7 +1,7 @@
 """A serial line between two programs on one machine: two pseudo-terminal pairs joined by a relay
 that forwards bytes at ``baud / 10`` bytes per second each way, and can flip bits.
 
-    python -m qst_mav.bridge.relay --baud 115200 [--noise 1e-4] [--seed 0]
+    python -m qst_mav.testing.paced_relay --baud 115200 [--noise 1e-4] [--seed 0]
 
 prints ``relay A_DEVICE B_DEVICE`` as its first line: one program opens A (the bridge), the other
 B (the companion), both as ordinary serial devices (pyserial, pymavlink). A pty on its own moves
@@ -184,7 +184,7 @@ class PacedRelay:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m qst_mav.bridge.relay", description=__doc__.split("\n\n")[0]
+        prog="python -m qst_mav.testing.paced_relay", description=__doc__.split("\n\n")[0]
     )
     p.add_argument("--baud", type=int, required=True, help="line speed (8N1)")
     p.add_argument("--noise", type=float, default=0.0, help="probability per byte of a bit flip")

@@ -3,7 +3,7 @@ through the bridge over a baud-paced pseudo-terminal serial line, in real time.
 
     qst-mav experiment stabilize --transport serial
 
-:class:`qst_mav.bridge.harness.SimBridgePty` starts the relay and ``qst-mav bridge --rig sim``
+:class:`qst_mav.testing.bridge_pty.SimBridgePty` starts the relay and ``qst-mav bridge --rig sim``
 (at the configuration's ``link.baud``, 921600 by default); ``qst-mav run --arm --log DIR
 --summary`` connects to the companion's end as ``DEVICE,BAUD``, exactly as on the real rig with
 a USB-serial cable. The trace joins the daemon's ``cycles.csv`` with the sim rig's ground-truth
@@ -23,7 +23,7 @@ import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from qst_mav.bridge.harness import BridgeHarnessError, SimBridgePty
+from qst_mav.testing.bridge_pty import BridgeHarnessError, SimBridgePty
 
 if TYPE_CHECKING:
     from qst_mav.experiments.inprocess import RunResult

@@ -5,7 +5,8 @@ pseudo-terminal relay.
         conn = mavutil.mavlink_connection(bridge.connection_string)   # "/dev/pts/N,115200"
         # or: qst-mav run --connect bridge.connection_string ...
 
-It starts ``python -m qst_mav.bridge.relay`` (two pty pairs joined at ``baud / 10`` bytes/s, with
+It starts ``python -m qst_mav.testing.paced_relay`` (two pty pairs joined at ``baud / 10``
+bytes/s, with
 optional bit-flip noise) and ``python -m qst_mav bridge --rig sim`` on the relay's A side; the
 companion opens :attr:`SimBridgePty.device` (the B side). Both children's stdout is read in
 threads; on exit the bridge gets SIGTERM first (motors safe), then the relay, and their final
@@ -189,7 +190,7 @@ class SimBridgePty:
             [
                 self.python,
                 "-m",
-                "qst_mav.bridge.relay",
+                "qst_mav.testing.paced_relay",
                 "--baud",
                 str(self.baud),
                 "--noise",
