@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from qst_mav import config, quat
-from qst_mav.estimation import RateEstimator, bench
+from qst_mav.bench import estimator as bench
+from qst_mav.estimation import RateEstimator
 from qst_mav.estimation.kalman import DIM_X, gated_update
 from qst_mav.samples import AttitudeSample, GyroSample
 
