@@ -18,16 +18,17 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from qst_mav import cliargs, quat
 from qst_mav.daemon import CSV_COLUMNS
-from qst_mav.errors import QstMavError
+from qst_mav.errors import LinkError, QstMavError
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -157,49 +158,69 @@ def load_cycles(path: Path) -> Traces:
     return tr
 
 
-def load_tlog(path: Path, progress: bool = False) -> Traces:
-    """Read a .tlog with pymavlink; bad bytes and a truncated end are noted, not fatal."""
-    from qst_mav.monitor.source import LinkError, open_connection
+Rows = list[tuple[float, ...]]
+
+
+@dataclass
+class _TlogRows:
+    """Each stream of a .tlog that the plot reads, as (t, values...) rows in file order."""
+
+    att: Rows = field(default_factory=list)
+    att_euler: Rows = field(default_factory=list)  # ATTITUDE (msg 30), if no quaternion
+    gyro: Rows = field(default_factory=list)
+    applied: Rows = field(default_factory=list)
+    sent: Rows = field(default_factory=list)
+    vect: dict[str, Rows] = field(default_factory=lambda: {"st_s": [], "st_int": []})
+    named: dict[str, Rows] = field(default_factory=lambda: {"st_err_deg": [], "st_sat": []})
+    good: int = 0
+    bad_bytes: int = 0
+
+    def add(self, m: Any) -> None:
+        mtype = m.get_type()
+        if mtype == "BAD_DATA":
+            self.bad_bytes += len(m.data)
+            return
+        self.good += 1
+        t = float(m._timestamp)
+        if mtype == "ATTITUDE_QUATERNION":
+            self.att.append((t, m.q1, m.q2, m.q3, m.q4, m.rollspeed, m.pitchspeed, m.yawspeed))
+        elif mtype == "ATTITUDE":
+            self.att_euler.append(
+                (t, m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed)
+            )
+        elif mtype == "HIGHRES_IMU":
+            self.gyro.append((t, m.xgyro, m.ygyro, m.zgyro))
+        elif mtype == "ACTUATOR_CONTROL_TARGET" and m.group_mlx == 0:
+            self.applied.append((t, *m.controls[:3]))
+        elif mtype == "SET_ACTUATOR_CONTROL_TARGET" and m.group_mlx == 0:
+            self.sent.append((t, *m.controls[:3]))
+        elif mtype == "DEBUG_VECT" and m.name in self.vect:
+            self.vect[m.name].append((t, m.x, m.y, m.z))
+        elif mtype == "NAMED_VALUE_FLOAT" and m.name in self.named:
+            self.named[m.name].append((t, m.value))
+
+    def t0(self) -> float:
+        streams = [self.att, self.att_euler, self.gyro, self.applied, self.sent]
+        streams += [*self.vect.values(), *self.named.values()]
+        return min(rows[0][0] for rows in streams if rows)
+
+
+def _read_tlog(path: Path, progress: bool) -> tuple[_TlogRows, int, int]:
+    """Every message of ``path`` into rows; returns (rows, bytes read as messages, size)."""
+    from qst_mav.monitor.source import open_connection
 
     try:
         log = open_connection(str(path), 115200)
     except LinkError as exc:
         raise PlotError(str(exc)) from None
-    att: list[tuple[float, ...]] = []
-    att_euler: list[tuple[float, ...]] = []  # ATTITUDE (msg 30), if no ATTITUDE_QUATERNION
-    gyro: list[tuple[float, ...]] = []
-    applied: list[tuple[float, ...]] = []
-    sent: list[tuple[float, ...]] = []
-    vect: dict[str, list[tuple[float, ...]]] = {"st_s": [], "st_int": []}
-    named: dict[str, list[tuple[float, float]]] = {"st_err_deg": [], "st_sat": []}
-    bad_bytes = 0
-    good = 0
+    rows = _TlogRows()
     pos = 0
     size = path.stat().st_size
     next_report = 1 << 20
     try:
         while (m := log.recv_msg()) is not None:
             pos = log.f.tell()
-            mtype = m.get_type()
-            if mtype == "BAD_DATA":
-                bad_bytes += len(m.data)
-                continue
-            good += 1
-            t = float(m._timestamp)
-            if mtype == "ATTITUDE_QUATERNION":
-                att.append((t, m.q1, m.q2, m.q3, m.q4, m.rollspeed, m.pitchspeed, m.yawspeed))
-            elif mtype == "ATTITUDE":
-                att_euler.append((t, m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed))
-            elif mtype == "HIGHRES_IMU":
-                gyro.append((t, m.xgyro, m.ygyro, m.zgyro))
-            elif mtype == "ACTUATOR_CONTROL_TARGET" and m.group_mlx == 0:
-                applied.append((t, *m.controls[:3]))
-            elif mtype == "SET_ACTUATOR_CONTROL_TARGET" and m.group_mlx == 0:
-                sent.append((t, *m.controls[:3]))
-            elif mtype == "DEBUG_VECT" and m.name in vect:
-                vect[m.name].append((t, m.x, m.y, m.z))
-            elif mtype == "NAMED_VALUE_FLOAT" and m.name in named:
-                named[m.name].append((t, m.value))
+            rows.add(m)
             if progress and pos >= next_report:
                 print(f"\rreading {path}: {100.0 * pos / size:.0f} %", end="", file=sys.stderr)
                 next_report = pos + (1 << 20)
@@ -207,61 +228,76 @@ def load_tlog(path: Path, progress: bool = False) -> Traces:
         log.close()
         if progress and size >= 1 << 20:
             print(file=sys.stderr)
-    if good == 0:
+    return rows, pos, size
+
+
+def load_tlog(path: Path, progress: bool = False) -> Traces:
+    """Read a .tlog with pymavlink; bad bytes and a truncated end are noted, not fatal."""
+    rows, pos, size = _read_tlog(path, progress)
+    if rows.good == 0:
         raise PlotError(
             f"{path}: no MAVLink message in the file"
-            + (f" ({bad_bytes} bytes of bad data)" if bad_bytes else "")
+            + (f" ({rows.bad_bytes} bytes of bad data)" if rows.bad_bytes else "")
         )
-    if not att and not att_euler:
-        raise PlotError(f"{path}: {good} MAVLink messages but no ATTITUDE_QUATERNION or ATTITUDE")
-    streams: list[list[tuple[float, ...]]] = [att, att_euler, gyro, applied, sent]
-    streams += list(vect.values())
-    streams += [list(v) for v in named.values()]
-    t0 = min(rows[0][0] for rows in streams if rows)
-
-    def arr(rows: list[tuple[float, ...]] | list[tuple[float, float]]) -> Array:
-        a = np.asarray(rows, dtype=np.float64)
-        a[:, 0] -= t0
-        return a
-
-    if att:
-        a = arr(att)
-        tr = Traces(kind=".tlog", t_s=a[:, 0], euler_deg=euler_deg_batch(a[:, 1:5]))
-        tr.t_rates_s, tr.rates_rad_s = a[:, 0], a[:, 5:8]
-    else:
-        a = arr(att_euler)
-        eu = np.degrees(np.unwrap(a[:, 1:4], axis=0))
-        tr = Traces(kind=".tlog", t_s=a[:, 0], euler_deg=eu)
-        tr.t_rates_s, tr.rates_rad_s = a[:, 0], a[:, 4:7]
-    if gyro and tr.rates_rad_s is not None and not np.isfinite(tr.rates_rad_s).any():
-        g = arr(gyro)
-        tr.t_rates_s, tr.rates_rad_s = g[:, 0], g[:, 1:4]  # the gyro is all there is
-    elif gyro and len(gyro) == len(tr.t_s):
-        tr.rates_ref_rad_s, tr.rates_ref_label = arr(gyro)[:, 1:4], "HIGHRES_IMU gyro"
-    if applied:
-        u = arr(applied)
-        tr.t_u_s, tr.u = u[:, 0], u[:, 1:4]
-    if sent:
-        u2 = arr(sent)
-        tr.t_u2_s, tr.u2 = u2[:, 0], u2[:, 1:4]
-    tr.u_label = "controls, normalized -1..1"
-    if vect["st_s"]:
-        v = arr(vect["st_s"])
-        tr.t_s_s, tr.s = v[:, 0], v[:, 1:4]
-    if vect["st_int"]:
-        v = arr(vect["st_int"])
-        tr.t_int_s, tr.integral = v[:, 0], v[:, 1:4]
-    if named["st_err_deg"]:
-        e = arr(named["st_err_deg"])
-        tr.t_err_s, tr.error_deg = e[:, 0], e[:, 1]
-    if named["st_sat"]:
-        sm = arr(named["st_sat"])
-        tr.t_sat_s, tr.sat_mask = sm[:, 0], sm[:, 1]
-    if bad_bytes:
-        tr.notes.append(f"{bad_bytes} bytes of bad data skipped")
+    if not rows.att and not rows.att_euler:
+        raise PlotError(
+            f"{path}: {rows.good} MAVLink messages but no ATTITUDE_QUATERNION or ATTITUDE"
+        )
+    tr = _tlog_traces(rows)
+    if rows.bad_bytes:
+        tr.notes.append(f"{rows.bad_bytes} bytes of bad data skipped")
     if size > pos:
         tr.notes.append(f"truncated: {size - pos} trailing bytes are no whole message")
     return tr
+
+
+def _tlog_traces(rows: _TlogRows) -> Traces:
+    t0 = rows.t0()
+
+    def arr(r: Rows) -> Array:
+        a = np.asarray(r, dtype=np.float64)
+        a[:, 0] -= t0
+        return a
+
+    if rows.att:
+        a = arr(rows.att)
+        tr = Traces(kind=".tlog", t_s=a[:, 0], euler_deg=euler_deg_batch(a[:, 1:5]))
+        tr.t_rates_s, tr.rates_rad_s = a[:, 0], a[:, 5:8]
+    else:
+        a = arr(rows.att_euler)
+        eu = np.degrees(np.unwrap(a[:, 1:4], axis=0))
+        tr = Traces(kind=".tlog", t_s=a[:, 0], euler_deg=eu)
+        tr.t_rates_s, tr.rates_rad_s = a[:, 0], a[:, 4:7]
+    if rows.gyro and tr.rates_rad_s is not None and not np.isfinite(tr.rates_rad_s).any():
+        g = arr(rows.gyro)
+        tr.t_rates_s, tr.rates_rad_s = g[:, 0], g[:, 1:4]  # the gyro is all there is
+    elif rows.gyro and len(rows.gyro) == len(tr.t_s):
+        tr.rates_ref_rad_s, tr.rates_ref_label = arr(rows.gyro)[:, 1:4], "HIGHRES_IMU gyro"
+    _tlog_extras(tr, rows, arr)
+    return tr
+
+
+def _tlog_extras(tr: Traces, rows: _TlogRows, arr: Callable[[Rows], Array]) -> None:
+    """Torques and the controller's DEBUG_VECT / NAMED_VALUE_FLOAT streams, where present."""
+    if rows.applied:
+        u = arr(rows.applied)
+        tr.t_u_s, tr.u = u[:, 0], u[:, 1:4]
+    if rows.sent:
+        u2 = arr(rows.sent)
+        tr.t_u2_s, tr.u2 = u2[:, 0], u2[:, 1:4]
+    tr.u_label = "controls, normalized -1..1"
+    if rows.vect["st_s"]:
+        v = arr(rows.vect["st_s"])
+        tr.t_s_s, tr.s = v[:, 0], v[:, 1:4]
+    if rows.vect["st_int"]:
+        v = arr(rows.vect["st_int"])
+        tr.t_int_s, tr.integral = v[:, 0], v[:, 1:4]
+    if rows.named["st_err_deg"]:
+        e = arr(rows.named["st_err_deg"])
+        tr.t_err_s, tr.error_deg = e[:, 0], e[:, 1]
+    if rows.named["st_sat"]:
+        sm = arr(rows.named["st_sat"])
+        tr.t_sat_s, tr.sat_mask = sm[:, 0], sm[:, 1]
 
 
 def load(path: Path, progress: bool = False) -> Traces:
@@ -298,8 +334,25 @@ def figure(tr: Traces, title: str) -> Figure:
 
     fig = Figure(figsize=(11, 14), dpi=100, layout="constrained")
     axs = fig.subplots(6, 1, sharex=True)
-    # 1. attitude against the reference
-    ax = axs[0]
+    _attitude_panel(axs[0], tr)
+    _error_panel(axs[1], tr)
+    _rates_panel(axs[2], tr)
+    _torque_panel(axs[3], tr)
+    # 5. sliding variable (eq 17) and 6. integral terms (eq 24)
+    for ax, t, y, what in (
+        (axs[4], tr.t_s_s, tr.s, "sliding variable s = e_w + lambda e_q (eq 17)"),
+        (axs[5], tr.t_int_s, tr.integral, "super-twisting integral terms (eq 24)"),
+    ):
+        if not _three(ax, t, y):
+            _no_data(ax, what.split(" (")[0])
+        ax.set_title(what, loc="left")
+        ax.axhline(0.0, color="gray", lw=0.5)
+    axs[5].set_xlabel("time (s)")
+    fig.suptitle(title)
+    return fig
+
+
+def _attitude_panel(ax: Any, tr: Traces) -> None:
     _three(ax, tr.t_s, tr.euler_deg)
     if _three(ax, tr.t_ref_s, tr.euler_ref_deg, "--", " ref"):
         ax.set_title("attitude (ZYX Euler) against the reference, dashed", loc="left")
@@ -307,8 +360,9 @@ def figure(tr: Traces, title: str) -> Figure:
         ax.set_title("attitude (ZYX Euler); no reference in this log", loc="left")
     ax.set_ylabel("deg")
     ax.legend(loc="upper right", ncol=6, fontsize="small")
-    # 2. attitude error
-    ax = axs[1]
+
+
+def _error_panel(ax: Any, tr: Traces) -> None:
     if tr.error_deg is not None and tr.t_err_s is not None:
         ax.plot(tr.t_err_s, tr.error_deg, color="black", lw=1.0)
         finite = tr.error_deg[np.isfinite(tr.error_deg)]
@@ -318,8 +372,9 @@ def figure(tr: Traces, title: str) -> Figure:
         _no_data(ax, "attitude error")
     ax.set_title("attitude error (angle to the reference)", loc="left")
     ax.set_ylabel("deg")
-    # 3. body rates
-    ax = axs[2]
+
+
+def _rates_panel(ax: Any, tr: Traces) -> None:
     if not _three(ax, tr.t_rates_s, tr.rates_rad_s):
         _no_data(ax, "body rates")
     elif tr.rates_ref_rad_s is not None:
@@ -330,8 +385,10 @@ def figure(tr: Traces, title: str) -> Figure:
         loc="left",
     )
     ax.set_ylabel("rad/s")
-    # 4. torques / controls, saturation shaded
-    ax = axs[3]
+
+
+def _torque_panel(ax: Any, tr: Traces) -> None:
+    """Torques or controls, the sent ones dashed, saturation shaded."""
     has_u = _three(ax, tr.t_u_s, tr.u)
     if _three(ax, tr.t_u2_s, tr.u2, "--", " sent"):
         ax.legend(loc="upper right", ncol=6, fontsize="small")
@@ -350,18 +407,6 @@ def figure(tr: Traces, title: str) -> Figure:
         loc="left",
     )
     ax.set_ylabel(tr.u_label)
-    # 5. sliding variable (eq 17) and 6. integral terms (eq 24)
-    for ax, t, y, what in (
-        (axs[4], tr.t_s_s, tr.s, "sliding variable s = e_w + lambda e_q (eq 17)"),
-        (axs[5], tr.t_int_s, tr.integral, "super-twisting integral terms (eq 24)"),
-    ):
-        if not _three(ax, t, y):
-            _no_data(ax, what.split(" (")[0])
-        ax.set_title(what, loc="left")
-        ax.axhline(0.0, color="gray", lw=0.5)
-    axs[5].set_xlabel("time (s)")
-    fig.suptitle(title)
-    return fig
 
 
 FINAL_TAIL_S = 1.0  # the title's "last s" of the error

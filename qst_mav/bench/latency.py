@@ -95,9 +95,22 @@ def measure(
         e2e_us = np.array(relay.e2e_ns, dtype=float) / 1000.0
     if proc.returncode != 0:
         raise RuntimeError(f"qst-mav run exited {proc.returncode}:\n{proc.stderr[-2000:]}")
-    summary = json.loads(summary_path.read_text())
-    m = _CPU_RE.search(proc.stdout)
-    cpu = float(m.group(3)) if m else None
+    return _result(rate_hz, duration_s, with_log, wall, json.loads(summary_path.read_text()),
+                   proc.stdout, e2e_us, (hop50, hop99))  # fmt: skip
+
+
+def _result(
+    rate_hz: float,
+    duration_s: float,
+    with_log: bool,
+    wall: float,
+    summary: dict[str, Any],
+    stdout: str,
+    e2e_us: Any,
+    hops_ns: tuple[float, float],
+) -> dict[str, Any]:
+    """One measurement's numbers from the daemon's summary and stdout and the relay's times."""
+    m = _CPU_RE.search(stdout)
     loop_s = float(m.group(2)) if m else None
     return {
         "rate_hz": rate_hz,
@@ -111,15 +124,15 @@ def measure(
         "e2e_us_p99": float(np.percentile(e2e_us, 99)) if e2e_us.size else None,
         "e2e_us_max": float(e2e_us.max()) if e2e_us.size else None,
         "e2e_matched": int(e2e_us.size),
-        "relay_hop_us_p50": hop50 / 1000.0,
-        "relay_hop_us_p99": hop99 / 1000.0,
+        "relay_hop_us_p50": hops_ns[0] / 1000.0,
+        "relay_hop_us_p99": hops_ns[1] / 1000.0,
         "deadline_misses": summary["deadline_misses"],
         "superseded": int(m.group(4)) if m else None,
         "misses_slow_cycles": int(m.group(5)) if m else None,
         "misses_superseded_waited": int(m.group(6)) if m else None,
         "stale_events": summary["stale_events"],
         "rejected_samples": summary["rejected_samples"],
-        "daemon_cpu_percent": cpu,
+        "daemon_cpu_percent": float(m.group(3)) if m else None,
         "wall_s": wall,
     }
 
@@ -156,6 +169,12 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(r, indent=2))
         return 0
+    _print_table(args, r)
+    return 0
+
+
+def _print_table(args: argparse.Namespace, r: dict[str, Any]) -> None:
+    from rich.console import Console
     from rich.table import Table
 
     t = Table(title=f"qst-mav bench latency --rate {args.rate:g} --duration {args.duration:g}")
@@ -191,4 +210,3 @@ def run(args: argparse.Namespace) -> int:
     for a, b in rows:
         t.add_row(a, b)
     Console().print(t)
-    return 0

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from qst_mav.experiments.inprocess import RunResult
 from qst_mav.experiments.trace import Trace
@@ -100,6 +101,40 @@ def initial_truth(cfg: Config, q0: tuple[float, ...], seed: int) -> dict[str, tu
     }
 
 
+class _TruthRows:
+    """The ground-truth log's rows looked up by plant step, for each logged control cycle;
+    step 0 may be missing from the log (the initial state is known)."""
+
+    def __init__(
+        self,
+        header: list[str],
+        data: FloatArray,
+        path: Path,
+        steps: npt.NDArray[np.int64],
+        cycle_steps: npt.NDArray[np.int64],
+        step_s: float,
+        init: dict[str, tuple[float, ...]],
+    ) -> None:
+        self.header, self.data, self.path = header, data, path
+        self.pos = {int(v): i for i, v in enumerate(steps)}
+        self.k, self.step_s, self.init = cycle_steps, step_s, init
+
+    def at_cycles(self, names: tuple[str, ...], key: str) -> FloatArray:
+        block = _cols(self.header, self.data, names, self.path)
+        out = np.empty((len(self.k), len(names)))
+        for j, kk in enumerate(self.k):
+            i = self.pos.get(int(kk))
+            if i is not None:
+                out[j] = block[i]
+            elif kk == 0:
+                out[j] = self.init[key]
+            else:
+                raise _transport_error(
+                    f"{self.path}: no ground-truth row for t = {kk * self.step_s:.3f} s"
+                )
+        return out
+
+
 def join_logs(
     cycles_csv: Path,
     truth_csv: Path,
@@ -128,24 +163,9 @@ def join_logs(
         raise _transport_error(f"{cycles_csv}: no control cycle was logged")
     k = np.round((t + plant_minus_vehicle_s) / step).astype(np.int64)
     tk = np.round(_cols(th, td, ("t_s",), truth_csv)[:, 0] / step).astype(np.int64)
-    pos = {int(v): i for i, v in enumerate(tk)}
     init = initial_truth(cfg, initial_q, seed)
-
-    def truth(names: tuple[str, ...], key: str) -> FloatArray:
-        block = _cols(th, td, names, truth_csv)
-        out = np.empty((len(k), len(names)))
-        for j, kk in enumerate(k):
-            i = pos.get(int(kk))
-            if i is not None:
-                out[j] = block[i]
-            elif kk == 0:
-                out[j] = init[key]
-            else:
-                raise _transport_error(
-                    f"{truth_csv}: no ground-truth row for t = {kk * step:.3f} s"
-                )
-        return out
-
+    rows = _TruthRows(th, td, truth_csv, tk, k, step, init)
+    truth = rows.at_cycles
     sat_mask = _cols(ch, cd, ("sat_mask",), cycles_csv)[:, 0].astype(np.int64)
     has_volts = cfg.actuators.kind in ("quanser", "rotor")
     return Trace(

@@ -382,17 +382,13 @@ def _fly_one(
 ) -> tuple[dict[str, Any], dict[str, Trace], list[Path]]:
     """All runs of one discretization into ``out``: metrics, the traces, the files."""
     out.mkdir(parents=True, exist_ok=True)
-    cfg0 = config.load(source)
-    q0 = quat.normalize(cfg0.experiment.initial_attitude)
+    q0 = quat.normalize(config.load(source).experiment.initial_attitude)
     cfg_path = out / "config.toml"
     cfg = _derive(plan, source, disc, q0, cfg_path, opts.overrides)
     duration = duration_of(plan, cfg, opts.duration_s)
-    fly = transport(opts.transport)
-    traces: dict[str, Trace] = {}
-    results: dict[str, RunResult] = {}
     files: list[Path] = [cfg_path]
+    results: dict[str, RunResult] = {}
     for ctl in plan.controllers:
-        label = f"{plan.name} {disc} {ctl} [{opts.transport}]"
         run_cfg, run_path = cfg, cfg_path
         if ctl == "euler":
             # The Euler baseline is a configuration too (controller.kind), so every transport
@@ -411,42 +407,51 @@ def _fly_one(
             controller=ctl,
             work_dir=out.resolve(),
         )
-        res = fly(req, progress(label, duration))
-        traces[ctl] = res.trace
-        results[ctl] = res
+        label = f"{plan.name} {disc} {ctl} [{opts.transport}]"
+        results[ctl] = transport(opts.transport)(req, progress(label, duration))
         name = "trace.csv" if len(plan.controllers) == 1 else f"trace_{ctl}.csv"
-        write_csv(res.trace, out / name)
+        write_csv(results[ctl].trace, out / name)
         files.append(out / name)
-
+    traces = {ctl: res.trace for ctl, res in results.items()}
     title = f"{plan.name} ({disc}, {opts.transport})"
+    m = _metrics_of(plan, cfg, source, disc, duration, traces["quaternion"])
     if plan.name != "singularity":
-        tr = traces["quaternion"]
-        m = _metrics_of(plan, cfg, source, disc, duration, tr)
-        files += _figures(plan, cfg, tr, out, title)
+        files += _figures(plan, cfg, traces["quaternion"], out, title)
     else:
-        per: dict[str, dict[str, Any]] = {}
-        for ctl, tr in traces.items():
-            mm = metrics.compute(tr, fallback_band_deg=cfg.experiment.recovery_band_deg)
-            if ctl == "euler":
-                failed, what = describe_failure(tr, mm, results[ctl])
-                mm = {**mm, "failed": failed, "failure": what}
-            per[ctl] = mm
-            files += _figures(
-                plan, cfg, tr, out, f"{title}, {CONTROLLER_LABEL[ctl]}", prefix=f"{ctl}_"
-            )
-        m = _metrics_of(plan, cfg, source, disc, duration, traces["quaternion"])
-        m["quaternion"] = per["quaternion"]
-        m["euler"] = per["euler"]
-        files.append(
-            figures.singularity(
-                {CONTROLLER_LABEL[c]: t for c, t in traces.items()},
-                out / "singularity.png",
-                f"singularity test from theta = phi = 90 deg, psi = 180 deg ({disc})",
-            )
-        )
+        files += _singularity(plan, cfg, disc, results, out, title, m)
     (out / "metrics.json").write_text(json.dumps(m, indent=2, allow_nan=False) + "\n")
     files.append(out / "metrics.json")
     return m, traces, files
+
+
+def _singularity(
+    plan: Plan,
+    cfg: Config,
+    disc: str,
+    results: dict[str, RunResult],
+    out: Path,
+    title: str,
+    m: dict[str, Any],
+) -> list[Path]:
+    """The singularity test's per-controller metrics (into ``m``) and figures."""
+    files: list[Path] = []
+    for ctl, res in results.items():
+        mm = metrics.compute(res.trace, fallback_band_deg=cfg.experiment.recovery_band_deg)
+        if ctl == "euler":
+            failed, what = describe_failure(res.trace, mm, res)
+            mm = {**mm, "failed": failed, "failure": what}
+        m[ctl] = mm
+        files += _figures(
+            plan, cfg, res.trace, out, f"{title}, {CONTROLLER_LABEL[ctl]}", prefix=f"{ctl}_"
+        )
+    files.append(
+        figures.singularity(
+            {CONTROLLER_LABEL[c]: r.trace for c, r in results.items()},
+            out / "singularity.png",
+            f"singularity test from theta = phi = 90 deg, psi = 180 deg ({disc})",
+        )
+    )
+    return files
 
 
 def _code_version() -> dict[str, Any]:
