@@ -3,11 +3,12 @@ import math
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from support import CONFIGS
 
 from qst_mav import allocation, config
 
-QUANSER = config.load("configs/quanser_3dof.toml")
-PAPER = config.load("configs/paper.toml")
+QUANSER = config.load(str(CONFIGS / "quanser_3dof.toml"))
+PAPER = config.load(str(CONFIGS / "paper.toml"))
 torque = st.floats(-3.0, 3.0, allow_nan=False)
 
 

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+from support import CONFIGS
 from support import REPO as REPO_ROOT
 
 from qst_mav.bridge.cli import load_signing_key
@@ -36,7 +37,7 @@ def _bridge(capsys, *args):
         (["--serial", "PTY", "--baud", "115200", "--initial-attitude", "1,2"], 2, "4 finite"),
         (["--serial", "PTY", "--baud", "115200", "--config", "nope.toml"], 2, "cannot read"),
         (
-            ["--serial", "PTY", "--baud", "115200", "--config", "configs/free_body.toml"],
+            ["--serial", "PTY", "--baud", "115200", "--config", str(CONFIGS / "free_body.toml")],
             2,
             "actuators.kind = 'quanser'",
         ),

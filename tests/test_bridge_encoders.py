@@ -5,6 +5,7 @@ import math
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from support import CONFIGS
 
 from qst_mav import config, quat
 from qst_mav.bridge.encoders import EncoderGeometry, GimbalRateFilter, body_rates_from_euler_rates
@@ -17,7 +18,7 @@ counts = st.integers(-N // 4 + 1, N // 4 - 1)  # within +/-90 deg: ZYX is unique
 
 @pytest.fixture(scope="module")
 def cfg():
-    return config.load("configs/quanser_3dof.toml")
+    return config.load(str(CONFIGS / "quanser_3dof.toml"))
 
 
 def test_geometry_from_the_rig_config(cfg):

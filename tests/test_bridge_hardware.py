@@ -6,6 +6,7 @@ import os
 import time
 
 import pytest
+from support import CONFIGS
 
 from qst_mav import config
 from qst_mav.bridge.encoders import EncoderGeometry
@@ -24,7 +25,7 @@ pytestmark = [
 def test_board_opens_reads_level_encoders_and_closes_safe():
     from qst_mav.bridge.quanser_rig import QuanserRig
 
-    cfg = config.load(os.environ.get("QST_MAV_CONFIG", "configs/quanser_3dof.toml"))
+    cfg = config.load(os.environ.get("QST_MAV_CONFIG", str(CONFIGS / "quanser_3dof.toml")))
     rig = QuanserRig.open(cfg, time.monotonic)
     try:
         first = rig.read_encoders()

@@ -13,11 +13,12 @@ import time
 
 import pytest
 from pymavlink import mavutil
+from support import CONFIGS
 
 from qst_mav.testing.bridge_pty import SimBridgePty
 from qst_mav.testing.paced_relay import PacedRelay
 
-CONFIG = "configs/quanser_3dof.toml"
+CONFIG = str(CONFIGS / "quanser_3dof.toml")
 WATCHDOG_S = 0.1  # configs/quanser_3dof.toml [failsafe] watchdog_s
 
 

@@ -11,13 +11,14 @@ from array import array
 from typing import ClassVar
 
 import pytest
+from support import CONFIGS
 
 from qst_mav import config
 from qst_mav.bridge.quanser_rig import INSTALL_HINT, QuanserRig
 from qst_mav.bridge.rig import RigError, open_rig
 from qst_mav.cli import main
 
-CFG = config.load("configs/quanser_3dof.toml")
+CFG = config.load(str(CONFIGS / "quanser_3dof.toml"))
 
 
 class FakeHILError(Exception):

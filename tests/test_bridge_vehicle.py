@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav2
+from support import CONFIGS
 
 from qst_mav import config
 from qst_mav.allocation import QuanserMixer, from_controls
@@ -19,7 +20,7 @@ from qst_mav.bridge.vehicle import BridgeVehicle
 from qst_mav.config import actuator_torque_authority
 from qst_mav.signing import timestamp_now
 
-CFG = config.load("configs/quanser_3dof.toml")
+CFG = config.load(str(CONFIGS / "quanser_3dof.toml"))
 WATCHDOG_S = CFG.failsafe.watchdog_s
 
 
@@ -397,7 +398,7 @@ def test_shutdown_leaves_the_motors_safe():
 
 
 def test_the_bridge_needs_the_quanser_actuators():
-    cfg = config.load("configs/free_body.toml")
+    cfg = config.load(str(CONFIGS / "free_body.toml"))
     clock = FakeClock()
     with pytest.raises(config.ConfigError, match=r"actuators\.kind"):
         BridgeVehicle(cfg, FakeRig(clock), lambda b, d: True, baud=115200, boot_s=0.0)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import CONFIGS
 from test_experiment_metrics import make_trace  # one synthetic-trace builder
 
 from qst_mav import config, configfile, quat
@@ -332,7 +333,7 @@ def test_bench_loop_prints_its_tables(capsys: pytest.CaptureFixture[str]) -> Non
 
 
 def test_controller_variants_fly_another_configs_gains(capsys: pytest.CaptureFixture[str]) -> None:
-    proper = config.load("configs/quanser_3dof_proper.toml").controller
+    proper = config.load(str(CONFIGS / "quanser_3dof_proper.toml")).controller
     for name in ("sta-proper", "sta@quanser_3dof_proper", "sta@configs/quanser_3dof_proper.toml"):
         cfg, _ = configs(Task(name, "stabilize", 0, 1.0), spec_of("stabilize", 0, 1.0))
         c = cfg.controller

@@ -2,14 +2,14 @@ import math
 import subprocess
 import sys
 import tomllib
-from pathlib import Path
 
 import pytest
+from support import CONFIGS as CONFIG_DIR
 
 from qst_mav import config
 from qst_mav.cli import main
 
-CONFIGS = sorted((Path(__file__).parent.parent / "configs").glob("*.toml"))
+CONFIGS = sorted(CONFIG_DIR.glob("*.toml"))
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
@@ -20,7 +20,7 @@ def test_every_shipped_config_loads(path):
 
 
 def test_quanser_constants_and_units():
-    cfg = config.load("configs/quanser_3dof.toml")
+    cfg = config.load(str(CONFIG_DIR / "quanser_3dof.toml"))
     assert cfg.plant.hard_stop_pitch_rad == pytest.approx(math.radians(37.5))
     assert cfg.actuators.kf_n_per_v == 0.1188
     lim = cfg.torque_limits_nm()
@@ -33,7 +33,7 @@ def test_quanser_constants_and_units():
 
 
 def test_paper_config_is_tables_as_printed():
-    cfg = config.load("configs/paper.toml")
+    cfg = config.load(str(CONFIG_DIR / "paper.toml"))
     assert cfg.actuators.thrust_factor == 2.98e-6 and cfg.actuators.drag_factor == 1.14e-7
     assert cfg.plant.inertia_kg_m2 == (0.0552, 0.0552, 0.1104)
     assert cfg.controller.k1 == (200.0, 200.0, 150.0)
@@ -41,7 +41,7 @@ def test_paper_config_is_tables_as_printed():
 
 
 def _write(tmp_path, mutate):
-    data = tomllib.loads(Path("configs/quanser_3dof.toml").read_text())
+    data = tomllib.loads((CONFIG_DIR / "quanser_3dof.toml").read_text())
     mutate(data)
     p = tmp_path / "bad.toml"
     lines = []
@@ -130,7 +130,7 @@ def test_non_utf8_config_names_the_file_and_the_byte_offset(tmp_path, data, offs
 
 
 def test_cli_config_show_and_bad_config_exit_code(tmp_path, capsys):
-    assert main(["config", "show", "configs/quanser_3dof.toml"]) == 0
+    assert main(["config", "show", str(CONFIG_DIR / "quanser_3dof.toml")]) == 0
     out = capsys.readouterr().out
     assert "hard_stop_pitch_rad" in out and "N m" in out
     p = _write(tmp_path, lambda d: d["plant"].update(inertia_kg_m2=[0.1, -1.0, 0.1]))

@@ -10,13 +10,14 @@ import math
 
 import numpy as np
 import pytest
+from support import CONFIGS
 
 from qst_mav import config, quat
 from qst_mav.control import ControlStatus, SuperTwistingController
 from qst_mav.control.reference import Hold, Sine
 
-FREE = config.load("configs/free_body.toml")
-RIG = config.load("configs/quanser_3dof.toml")
+FREE = config.load(str(CONFIGS / "free_body.toml"))
+RIG = config.load(str(CONFIGS / "quanser_3dof.toml"))
 PAPER_GAINS = dict(lambda_=(2.0, 2.0, 1.5), k1=(200.0, 200.0, 150.0), k2=(40.0, 50.0, 20.0))
 J_RIG = RIG.plant.inertia_kg_m2
 RIG_LIMITS = RIG.torque_limits_nm()

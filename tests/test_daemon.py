@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from support import CONFIGS
 
 from qst_mav import config, quat
 from qst_mav.control.reference import parse_reference
@@ -35,7 +36,7 @@ from qst_mav.link import (
 from qst_mav.pipeline import ControlPipeline
 from qst_mav.samples import AttitudeSample
 
-CFG = config.load("configs/quanser_3dof.toml")
+CFG = config.load(str(CONFIGS / "quanser_3dof.toml"))
 MS = 1_000_000
 PERIOD_NS = 4 * MS  # 250 Hz
 

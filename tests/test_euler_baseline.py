@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from support import CONFIGS
 from test_control import PAPER_GAINS, PAPER_Q0, simulate
 
 from qst_mav import config, quat
@@ -13,7 +14,7 @@ from qst_mav.control import EulerSuperTwistingController, SuperTwistingControlle
 from qst_mav.control.euler_baseline import body_to_euler_rates
 from qst_mav.control.reference import Hold, Sine, euler_rates_to_body
 
-FREE = config.load("configs/free_body.toml")
+FREE = config.load(str(CONFIGS / "free_body.toml"))
 J = FREE.plant.inertia_kg_m2
 LIM = FREE.torque_limits_nm()
 SINGULAR = quat.normalize((0.5, -0.5, 0.5, 0.5))  # ZYX (90, 90, 180) deg

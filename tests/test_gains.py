@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from support import CONFIGS
 
 from qst_mav import cli, config
 from qst_mav.control import gains, sta
 
-PAPER = config.load("configs/paper.toml")
+PAPER = config.load(str(CONFIGS / "paper.toml"))
 
 
 @given(st.floats(0.5, 300.0), st.floats(0.1, 100.0))
@@ -97,7 +98,7 @@ def test_paper_gains_numbers():
 
 
 def test_gains_json_schema(capsys):
-    assert cli.main(["gains", "configs/paper.toml", "--json"]) == 0
+    assert cli.main(["gains", str(CONFIGS / "paper.toml"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert list(out) == ["axes"]
     keys = [
@@ -117,13 +118,13 @@ def test_gains_json_schema(capsys):
 
 
 def test_gains_cli_overrides_and_failures(capsys):
-    assert cli.main(["gains", "configs/paper.toml", "--json", "--h-max", "1,100,1"]) == 0
+    assert cli.main(["gains", str(CONFIGS / "paper.toml"), "--json", "--h-max", "1,100,1"]) == 0
     pitch = json.loads(capsys.readouterr().out)["axes"][1]
     assert pitch["conditions_hold"] is False and pitch["gamma"] is None and pitch["T_r_s"] is None
-    assert cli.main(["gains", "configs/paper.toml"]) == 0
+    assert cli.main(["gains", str(CONFIGS / "paper.toml")]) == 0
     assert "eq 38-39 hold" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
-        cli.main(["gains", "configs/paper.toml", "--s0", "1,2"])
+        cli.main(["gains", str(CONFIGS / "paper.toml"), "--s0", "1,2"])
     assert e.value.code == 2
     assert "expected 3 comma-separated numbers" in capsys.readouterr().err
     assert cli.main(["gains", "no/such.toml"]) == 2

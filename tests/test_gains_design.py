@@ -6,12 +6,13 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from support import CONFIGS
 
 from qst_mav import cli, config, configfile
 from qst_mav.control import design, design_cli, gains
 from qst_mav.experiments import inprocess, metrics
 
-RIG = config.load("configs/quanser_3dof_tuned.toml")
+RIG = config.load(str(CONFIGS / "quanser_3dof_tuned.toml"))
 
 
 def _designed(settling_s: float, bound: float = 1.0) -> config.Config:
@@ -101,7 +102,8 @@ def test_k4_keeps_the_phase_margin_with_the_design_delay() -> None:
 
 
 def test_an_impossible_target_is_a_one_line_error(capsys: pytest.CaptureFixture[str]) -> None:
-    args = ["gains", "configs/quanser_3dof_tuned.toml", "--design", "--disturbance-bound", "1"]
+    cfg = str(CONFIGS / "quanser_3dof_tuned.toml")
+    args = ["gains", cfg, "--design", "--disturbance-bound", "1"]
     assert cli.main([*args, "--settling-s", "0.3"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "beyond the torque authority" in err
@@ -117,7 +119,7 @@ def test_an_impossible_target_is_a_one_line_error(capsys: pytest.CaptureFixture[
 
 def test_design_writes_a_loadable_config_that_says_where_it_came_from(tmp_path: Path) -> None:
     out = tmp_path / "designed.toml"
-    args = ["gains", "configs/quanser_3dof_tuned.toml", "--design", "--settling-s", "1.2"]
+    args = ["gains", str(CONFIGS / "quanser_3dof_tuned.toml"), "--design", "--settling-s", "1.2"]
     assert cli.main([*args, "--disturbance-bound", "2", "--out", str(out)]) == 0
     text = out.read_text()
     assert text.startswith("# Produced by the gain designer")
@@ -128,7 +130,7 @@ def test_design_writes_a_loadable_config_that_says_where_it_came_from(tmp_path: 
 
 
 def test_shipped_designed_config_is_the_designers_output() -> None:
-    shipped = Path("configs/quanser_3dof_designed.toml").read_text()
+    shipped = (CONFIGS / "quanser_3dof_designed.toml").read_text()
     assert shipped == design_cli.render(RIG, 0.95, 1.0)
 
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from support import CONFIGS
 
 from qst_mav import config, quat
 from qst_mav.daemon import Daemon, DaemonOptions, build
@@ -109,7 +110,7 @@ def test_hostile_command_parameters_are_denied_by_the_bridge():
 
     from qst_mav.testing.bridge_pty import SimBridgePty
 
-    with SimBridgePty("configs/quanser_3dof.toml", 921600) as bridge:
+    with SimBridgePty(str(CONFIGS / "quanser_3dof.toml"), 921600) as bridge:
         comp = Companion(bridge)
         try:
             comp.heartbeat()

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from support import CONFIGS
 
 from qst_mav import config, quat
 from qst_mav.control.reference import Hold, RefSample, parse_reference
@@ -25,7 +26,7 @@ from qst_mav.pipeline import (
 )
 from qst_mav.samples import AttitudeSample, GyroSample
 
-CFG = config.load("configs/quanser_3dof.toml")
+CFG = config.load(str(CONFIGS / "quanser_3dof.toml"))
 Q0 = quat.normalize((0.96, 0.2, 0.2, -0.1))
 
 

@@ -5,6 +5,7 @@ import math
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from support import CONFIGS
 
 from qst_mav import config, quat
 from qst_mav.control.reference import (
@@ -18,7 +19,7 @@ from qst_mav.control.reference import (
     parse_reference,
 )
 
-CFG = config.load("configs/quanser_3dof.toml")
+CFG = config.load(str(CONFIGS / "quanser_3dof.toml"))
 angle = st.floats(-math.pi, math.pi, allow_nan=False)
 unit_q = st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 4).filter(
     lambda q: sum(x * x for x in q) > 0.05
