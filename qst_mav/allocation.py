@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from qst_mav.config import ActuatorConfig, actuator_torque_authority
+from qst_mav.config import ActuatorConfig
 from qst_mav.types import Vec3, Volts4
 
 
@@ -215,8 +215,3 @@ def to_throttle(thrust_n: float, max_thrust: float) -> float:
     if max_thrust <= 0.0 or not thrust_n > 0.0:
         return 0.0
     return _clip(thrust_n / max_thrust, 0.0, 1.0)
-
-
-def authority(a: ActuatorConfig) -> Vec3:
-    """Per-axis torque (N m) that a control of 1.0 means (re-exported for the link code)."""
-    return actuator_torque_authority(a)
