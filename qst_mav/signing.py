@@ -34,6 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from qst_mav.errors import LinkError
+
 EPOCH_2015_UNIX_S = 1420070400.0
 TICKS_PER_S = 100_000
 NEW_STREAM_WINDOW = 60 * TICKS_PER_S  # one minute, the specification's rule
@@ -51,6 +53,26 @@ def streams_path(key_path: str | Path, role: str) -> Path:
     """Where a process of ``role`` (daemon, sitl, bridge) keeps its stream timestamps."""
     p = Path(key_path)
     return p.with_name(f"{p.name}.{role}-streams.json")
+
+
+def load_key(path: str | Path) -> bytes:
+    """The MAVLink 2 secret key of ``--signing-key FILE``: SHA-256 of the file's contents with
+    surrounding whitespace stripped (as MAVProxy's ``signing setup`` derives one from a
+    passphrase). Raises :class:`LinkError` naming the file if it cannot be read or is empty."""
+    p = Path(path)
+    try:
+        data = p.read_bytes().strip()
+    except OSError as exc:
+        raise LinkError(f"signing key {p}: cannot read: {exc.strerror or exc}") from None
+    if not data:
+        raise LinkError(f"signing key {p}: the file is empty (after stripping whitespace)")
+    return hashlib.sha256(data).digest()
+
+
+def open_signing(path: str | Path, role: str) -> Signing:
+    """The signing state of ``--signing-key FILE`` for a process of ``role`` (daemon, sitl,
+    bridge): the key, and the stream timestamps kept next to it across restarts."""
+    return Signing(load_key(path), streams_path(path, role))
 
 
 @dataclass

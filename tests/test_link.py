@@ -25,8 +25,9 @@ from qst_mav.link import (
     load_signing_key,
     open_link,
 )
-from qst_mav.link.pymavlink_link import PymavlinkLink, signing_timestamp_now
+from qst_mav.link.pymavlink_link import PymavlinkLink
 from qst_mav.samples import AttitudeSample, GyroSample
+from qst_mav.signing import timestamp_now
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -58,7 +59,7 @@ class FakeVehicle:
             if sign:
                 self.out.signing.secret_key = key
                 self.out.signing.sign_outgoing = True
-                self.out.signing.timestamp = signing_timestamp_now()
+                self.out.signing.timestamp = timestamp_now()
         self.lock = threading.Lock()
         self.stop = False
         self.armed = False

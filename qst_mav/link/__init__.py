@@ -14,13 +14,14 @@ was read, so the daemon can measure telemetry-to-command latency.
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 from qst_mav.errors import LinkError
 from qst_mav.quat import Quat, Vec3
+from qst_mav.signing import load_key as load_signing_key  # noqa: F401  (re-exported)
+from qst_mav.signing import open_signing as open_signing
 
 if TYPE_CHECKING:
     from qst_mav.signing import Signing
@@ -146,28 +147,6 @@ class Link(Protocol):
     def flush(self) -> None: ...
 
     def close(self) -> None: ...
-
-
-def load_signing_key(path: str | Path) -> bytes:
-    """The MAVLink 2 secret key of ``--signing-key FILE``: SHA-256 of the file's contents with
-    surrounding whitespace stripped (as MAVProxy's ``signing setup`` derives one from a
-    passphrase). Raises :class:`LinkError` naming the file if it cannot be read or is empty."""
-    p = Path(path)
-    try:
-        data = p.read_bytes().strip()
-    except OSError as exc:
-        raise LinkError(f"signing key {p}: cannot read: {exc.strerror or exc}") from None
-    if not data:
-        raise LinkError(f"signing key {p}: the file is empty (after stripping whitespace)")
-    return hashlib.sha256(data).digest()
-
-
-def open_signing(path: str | Path, role: str) -> Signing:
-    """The signing state of ``--signing-key FILE`` for a process of ``role`` (daemon, sitl,
-    bridge): the key, and the stream timestamps kept next to it across restarts."""
-    from qst_mav.signing import Signing, streams_path
-
-    return Signing(load_signing_key(path), streams_path(path, role))
 
 
 def open_link(

@@ -52,7 +52,7 @@ from qst_mav.link import (
 )
 from qst_mav.quat import Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
-from qst_mav.signing import Signing, timestamp_now
+from qst_mav.signing import Signing
 
 _TLOG_STAMP = struct.Struct(">Q")
 _GYRO_FIELDS = 8 | 16 | 32  # HIGHRES_IMU fields_updated: xgyro, ygyro, zgyro
@@ -69,11 +69,6 @@ def _mavlink2() -> Any:
     from pymavlink.dialects.v20 import common
 
     return common
-
-
-def signing_timestamp_now() -> int:
-    """MAVLink 2 signing timestamp: 10 us units since 2015-01-01 UTC."""
-    return timestamp_now()
 
 
 def _open_transport(connect: str, baud: int, source_system: int, source_component: int) -> Any:

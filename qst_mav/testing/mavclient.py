@@ -10,6 +10,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from qst_mav.signing import timestamp_now
 from qst_mav.sitl.process import SitlError
 
 
@@ -35,7 +36,7 @@ class MavClient:
             s.secret_key = signing_key
             s.sign_outgoing = True
             s.link_id = 1
-            s.timestamp = int(max(time.time() - 1420070400, 0) * 100_000)
+            s.timestamp = timestamp_now()
             s.allow_unsigned_callback = lambda _mav, _mid: False
 
     @property
