@@ -140,7 +140,9 @@ class RotorMixer:
         self.l = a.arm_length_m
         self.b = a.thrust_factor
         self.rho = a.drag_factor
-        self.wmax = a.max_rotor_speed_rad_s**2
+        self.speed_sq_max = (
+            a.max_rotor_speed_rad_s**2
+        )  # (rad/s)^2: the mixer works in squared speeds
         self.r = a.motor_resistance_ohm
         self.ke = a.motor_ke_v_s
         self.km = a.motor_km_nm_a
@@ -162,7 +164,7 @@ class RotorMixer:
         the limits allow it (see the module docstring).
         """
         lb = self.l * self.b
-        half = 0.5 * self.wmax
+        half = 0.5 * self.speed_sq_max
         d_r = tau_nm[0] / (2.0 * lb)
         d_p = tau_nm[1] / (2.0 * lb)
         sat = False
@@ -170,9 +172,9 @@ class RotorMixer:
             d_r, sat = math.copysign(half, d_r), sat or _beyond(d_r, half)
         if abs(d_p) > half:
             d_p, sat = math.copysign(half, d_p), sat or _beyond(d_p, half)
-        # 0 <= c +/- d <= wmax
-        lo13, hi13 = abs(d_p), self.wmax - abs(d_p)
-        lo24, hi24 = abs(d_r), self.wmax - abs(d_r)
+        # 0 <= c +/- d <= speed_sq_max
+        lo13, hi13 = abs(d_p), self.speed_sq_max - abs(d_p)
+        lo24, hi24 = abs(d_r), self.speed_sq_max - abs(d_r)
         y = tau_nm[2] / (2.0 * self.rho)  # c13 - c24
         if y > hi13 - lo24:
             y, sat = hi13 - lo24, sat or _beyond(y, hi13 - lo24)

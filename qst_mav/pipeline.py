@@ -232,7 +232,7 @@ class ControlPipeline:
             return self._reject(why)
         est, est_rejected = self._estimate(sample)
         if self._off_pending:
-            self._tell(ZERO3, sample.t_s)
+            self._feed_estimator_torque(ZERO3, sample.t_s)
         return CycleResult(
             ZERO3,
             ZERO3,
@@ -267,7 +267,7 @@ class ControlPipeline:
             res = CycleResult(ZERO3, ZERO3, self._last.status, est, ref, rejected=flag)
             self._last = res
             if self._commanding:
-                self._tell(ZERO3, t)
+                self._feed_estimator_torque(ZERO3, t)
             return res
         try:
             tau, status = self.controller.update(est.q, est.omega_rad_s, ref, dt)
@@ -278,7 +278,7 @@ class ControlPipeline:
             res = CycleResult(ZERO3, ZERO3, status, est, ref, rejected=REJECT_OUTPUT)
             self._last = res
             if self._commanding:
-                self._tell(ZERO3, t)
+                self._feed_estimator_torque(ZERO3, t)
             return res
         controls, asat = to_controls(tau, self.authority_nm)
         csat = status.saturated
@@ -291,10 +291,10 @@ class ControlPipeline:
         res = CycleResult(controls, tau, status, est, ref, tau_cmd, mask, rejected=flag)
         self._last = res
         if self._command_torque is not None:
-            self._tell(tau_cmd, t)
+            self._feed_estimator_torque(tau_cmd, t)
         return res
 
-    def _tell(self, tau_nm: Vec3, t_s: float) -> None:
+    def _feed_estimator_torque(self, tau_nm: Vec3, t_s: float) -> None:
         """The estimator's optional torque input (step 6 of the module docstring)."""
         if self._command_torque is None:
             return
@@ -329,7 +329,7 @@ class ControlPipeline:
         if not self._commanding:
             return
         if t_s is not None and math.isfinite(t_s):
-            self._tell(ZERO3, t_s)
+            self._feed_estimator_torque(ZERO3, t_s)
         else:
             self._off_pending = True
 

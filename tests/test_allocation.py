@@ -52,7 +52,7 @@ def test_rotor_model_limits_and_round_trip(r, p, y):
     m = allocation.RotorMixer(PAPER.actuators)
     thrust = PAPER.plant.mass_kg * 9.81
     a = m.allocate((r, p, y), thrust)
-    assert all(-1e-6 <= w <= m.wmax + 1e-6 for w in a.commands)
+    assert all(-1e-6 <= w <= m.speed_sq_max + 1e-6 for w in a.commands)
     tau, _ = m.torques(a.commands)
     assert tau == pytest.approx(a.achieved_nm, abs=1e-9)
     small = m.allocate((0.01 * r, 0.01 * p, 0.001 * y), thrust)
@@ -99,11 +99,11 @@ def test_quanser_every_achievable_torque_is_allocated_exactly(vf, vb, vl, vr):
 @given(st.floats(0, 1), st.floats(0, 1), st.floats(0, 1), st.floats(0, 1))
 def test_rotor_every_achievable_torque_is_allocated_exactly(a1, a2, a3, a4):
     m = allocation.RotorMixer(PAPER.actuators)
-    w = tuple(x * m.wmax for x in (a1, a2, a3, a4))
+    w = tuple(x * m.speed_sq_max for x in (a1, a2, a3, a4))
     tau, _ = m.torques(w)
     a = m.allocate(tau, PAPER.plant.mass_kg * 9.81)
     assert a.achieved_nm == pytest.approx(tau, abs=1e-9)
-    assert all(-1e-6 <= x <= m.wmax + 1e-6 for x in a.commands)
+    assert all(-1e-6 <= x <= m.speed_sq_max + 1e-6 for x in a.commands)
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2])
