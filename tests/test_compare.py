@@ -16,14 +16,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import CONFIGS
 from test_experiment_metrics import make_trace  # one synthetic-trace builder
 
-from qst_mav import config, quat
+from qst_mav import config, configfile, quat
 from qst_mav.cli import main
 from qst_mav.compare import campaign, engines, metrics, report
 from qst_mav.compare.runs import Task, configs, fly, run_task
 from qst_mav.compare.scenarios import SCENARIOS, Spec, spec_of
-from qst_mav.experiments import configfile, inprocess
+from qst_mav.experiments import inprocess
 from qst_mav.experiments.netem import LinkModel
 from qst_mav.experiments.trace import Trace
 
@@ -168,7 +169,7 @@ def test_an_ideal_link_changes_nothing_and_a_lossy_one_drops_its_share() -> None
 
 def test_plant_sine_disturbance_is_the_configured_sinusoid() -> None:
     from qst_mav import config
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
     raw = configfile.edit(
         configfile.read_raw(configfile.shipped_config("free_body")),
@@ -332,7 +333,7 @@ def test_bench_loop_prints_its_tables(capsys: pytest.CaptureFixture[str]) -> Non
 
 
 def test_controller_variants_fly_another_configs_gains(capsys: pytest.CaptureFixture[str]) -> None:
-    proper = config.load("configs/quanser_3dof_proper.toml").controller
+    proper = config.load(str(CONFIGS / "quanser_3dof_proper.toml")).controller
     for name in ("sta-proper", "sta@quanser_3dof_proper", "sta@configs/quanser_3dof_proper.toml"):
         cfg, _ = configs(Task(name, "stabilize", 0, 1.0), spec_of("stabilize", 0, 1.0))
         c = cfg.controller

@@ -9,21 +9,19 @@ qst_mav.control.design.RATE_NOISE_RAD_S).
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from support import CONFIGS
 
-from qst_mav import config, quat
+from qst_mav import config, configfile, quat
 from qst_mav.control.factory import controller_from_config
 from qst_mav.control.reference import Hold
 from qst_mav.control.supertwisting import SuperTwistingController
-from qst_mav.experiments import configfile
 
 H = 0.004
 J = (0.0552, 0.0552, 0.110)
 LIMITS = (1.1225, 1.1225, 0.3456)
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 DESIGNED = config.load(CONFIGS / "quanser_3dof_designed.toml")
 
 

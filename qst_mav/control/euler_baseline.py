@@ -40,7 +40,7 @@ from qst_mav.control import sta
 from qst_mav.control.checks import check_update_inputs, vec3
 from qst_mav.control.interface import ControlStatus
 from qst_mav.control.reference import RefSample, euler_accels_to_body
-from qst_mav.quat import Quat, Vec3
+from qst_mav.types import Quat, Vec3
 
 TWO_PI = 2.0 * math.pi
 RAD2DEG = 180.0 / math.pi

@@ -70,7 +70,7 @@ from qst_mav.control import sta
 from qst_mav.control.checks import vec3
 from qst_mav.control.interface import Bool3, ControlStatus
 from qst_mav.control.reference import RefSample
-from qst_mav.quat import Quat, Vec3
+from qst_mav.types import Quat, Vec3
 
 __all__ = ["DISCRETIZATIONS", "ERRORS", "Bool3", "ControlStatus", "SuperTwistingController"]
 

@@ -1,7 +1,7 @@
 """Where the super-twisting law's torque activity and its constant-disturbance error come from
 (docs/STA_NOISE.md): the comparison's runs (``qst_mav.compare``) with one thing changed.
 
-    .venv/bin/python benchmarks/sta_noise.py [--controllers NAME,...] [--seeds N]
+    qst-mav bench sta_noise [--controllers NAME,...] [--seeds N]
         [--scenario constant] [--set SECTION.KEY=JSON ...]
 
 For each controller (``qst-mav compare`` names, variants ``KIND@CONFIG`` included) and seed,
@@ -9,7 +9,9 @@ flies SCENARIO as the comparison does, and again with each ``--set`` change appl
 sides (e.g. ``disturbance.constant_nm=[0,0,0]``, ``sensors.encoder_counts_per_rev=1000000``),
 and prints per run: the steady error (largest error over the last 2 s), the mean error over
 the last 2 s, the torque total variation over the run and over its last 10 s per axis, and
-the RMS of the sliding variable s over the last 10 s (rad/s).
+the RMS of the sliding variable s over the last 10 s (rad/s). A change to a ``[controller]``
+key does nothing to a variant, which takes every controller key from its CONFIG: use a
+variant configuration for those.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from qst_mav.experiments import inprocess
 from qst_mav.experiments import metrics as em
 
 
-def _fly(task: runs.Task, extra: dict[str, object]) -> dict[str, object]:
+def fly(task: runs.Task, extra: dict[str, object]) -> dict[str, object]:
     spec = runs.spec_of(task.scenario, task.seed, task.duration_s)
     spec = dataclasses.replace(
         spec,
@@ -53,22 +55,22 @@ def _fly(task: runs.Task, extra: dict[str, object]) -> dict[str, object]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controllers", default="sta-designed,px4-cascade,lqr")
     p.add_argument("--scenario", default="constant")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON")
-    a = p.parse_args(argv)
-    variants = [{}] + [dict([(k, json.loads(v))]) for k, v in (s.split("=", 1) for s in a.set)]
+
+
+def run(a: argparse.Namespace) -> int:
+    variants: list[dict[str, object]] = [{}]
+    for text in a.set:
+        key, _, value = text.partition("=")
+        variants.append({key: json.loads(value)})
     for name in a.controllers.split(","):
         for seed in range(a.seeds):
             task = runs.Task(name, a.scenario, seed, 20.0)
             for extra in variants:
-                out = {"controller": name, "seed": seed, "change": extra, **_fly(task, extra)}
+                out = {"controller": name, "seed": seed, "change": extra, **fly(task, extra)}
                 print(json.dumps(out), flush=True)
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
