@@ -18,6 +18,7 @@ from qst_mav import config, configfile, quat
 from qst_mav.control.factory import controller_from_config
 from qst_mav.control.reference import Hold
 from qst_mav.control.supertwisting import SuperTwistingController
+from qst_mav.experiments import inprocess, metrics
 
 H = 0.004
 J = (0.0552, 0.0552, 0.110)
@@ -87,3 +88,30 @@ def test_designed_config_flies_the_filter_from_the_designer():
     assert isinstance(c, SuperTwistingController)
     t_m, h = DESIGNED.actuators.time_constant_s, 1.0 / DESIGNED.controller.rate_hz
     assert c.perturbation_filter_s == pytest.approx(t_m + h / 2.0, rel=1e-3)
+
+
+def _rig_steady_error_deg(changes: dict[str, object]) -> float:
+    """The designed config through the pipeline (rig model, encoders, the estimator) from the
+    paper's start, 20 s: the largest error over the last 2 s (the comparison's steady error)."""
+    raw = configfile.read_raw(CONFIGS / "quanser_3dof_designed.toml")
+    cfg = config.load_dict(configfile.edit(raw, {"disturbance.pulses": [], **changes}))
+    tr = inprocess.run(
+        cfg,
+        reference_spec="hold",
+        initial_q=cfg.experiment.initial_attitude,
+        duration_s=20.0,
+        seed=0,
+    ).trace
+    err = metrics.error_deg(tr)
+    return float(np.max(err[tr.t_s >= tr.t_s[-1] - 2.0]))
+
+
+@pytest.mark.slow
+def test_rig_constant_disturbance_is_rejected_to_the_noise_floor():
+    """0.1 N m on every axis: the steady error under 0.05 deg, and within a fifth of an
+    encoder count (0.044 deg) of the same run without the disturbance (what is left is the
+    encoders' floor, not an offset the disturbance leaves)."""
+    with_d = _rig_steady_error_deg({"disturbance.constant_nm": [0.1, 0.1, 0.1]})
+    without = _rig_steady_error_deg({})
+    assert with_d < 0.05, with_d
+    assert abs(with_d - without) < 0.2 * 0.044, (with_d, without)
