@@ -152,7 +152,7 @@ def test_each_sample_is_answered_with_its_own_vehicle_time():
     d, link, clock = _daemon()
     _feed(d, clock, 10, 5.0)
     assert [u for u, _ in link.controls] == [5_000_000 + 4000 * k for k in range(10)]
-    assert d.cycles == 10 and d.rejected == 0
+    assert d.counters.cycles == 10 and d.counters.rejected == 0
     # large error from the paper's start: the controller pushes, within -1..1
     assert all(-1.0 <= c <= 1.0 for _, cs in link.controls for c in cs)
     assert any(abs(c) > 0.1 for c in link.controls[-1][1])
@@ -218,10 +218,10 @@ def test_invalid_quaternion_rejected_counted_and_last_command_repeated(bad):
     t = _feed(d, clock, 20, 1.0)
     last = link.controls[-1][1]
     d.process([(clock(), AttitudeSample(t, bad))])
-    assert d.rejected == 1 and d.cycles == 20
+    assert d.counters.rejected == 1 and d.counters.cycles == 20
     assert link.controls[-1] == (round(t * 1e6), last)  # finite: the last command again
     _feed(d, clock, 3, round(t + 0.004, 6))
-    assert d.cycles == 23 and d.rejected == 1
+    assert d.counters.cycles == 23 and d.counters.rejected == 1
 
 
 def test_backwards_and_repeated_time():
@@ -229,9 +229,9 @@ def test_backwards_and_repeated_time():
     t = _feed(d, clock, 20, 1.0)
     n = len(link.controls)
     d.process([(clock(), AttitudeSample(t - 0.1, Q0))])  # backwards: nothing goes out
-    assert d.rejected == 1 and len(link.controls) == n
+    assert d.counters.rejected == 1 and len(link.controls) == n
     d.process([(clock(), AttitudeSample(round(t - 0.004, 6), Q0))])  # a resent sample
-    assert d.rejected == 2 and len(link.controls) == n + 1
+    assert d.counters.rejected == 2 and len(link.controls) == n + 1
     assert link.controls[-1][0] == link.controls[-2][0]  # answered again, same stamp
     assert d.rejected_by_reason == {"backwards": 1, "duplicate": 1}
 
@@ -241,7 +241,7 @@ def test_nan_time_is_rejected_and_not_answered():
     _feed(d, clock, 5, 1.0)
     n = len(link.controls)
     d.process([(clock(), AttitudeSample(math.nan, Q0))])
-    assert d.rejected == 1 and len(link.controls) == n
+    assert d.counters.rejected == 1 and len(link.controls) == n
 
 
 def test_disarmed_no_commands_integral_reset_then_rearm():
@@ -279,14 +279,14 @@ def test_superseded_samples_update_the_estimate_only():
     batch = [(clock(), AttitudeSample(t, Q0)) for t in (1.020, 1.024, 1.028)]
     d.process(batch)
     assert link.controls[-1][0] == 1_028_000
-    assert d.cycles == 6 and d.superseded == 2 and d.deadline_misses == 0
-    assert d.rejected == 0
+    assert d.counters.cycles == 6 and d.counters.superseded == 2 and d.counters.deadline_misses == 0
+    assert d.counters.rejected == 0
     # a stall of ours: samples that waited longer than a period before the answer went out
     now = clock.advance(20 * MS)
     batch = [(now - 12 * MS, AttitudeSample(1.032, Q0)), (now - 8 * MS, AttitudeSample(1.036, Q0))]
     batch.append((now - 1 * MS, AttitudeSample(1.040, Q0)))
     d.process(batch)
-    assert d.superseded == 4 and d.deadline_misses == 2
+    assert d.counters.superseded == 4 and d.counters.deadline_misses == 2
 
 
 def test_slow_cycles_are_deadline_misses_and_in_the_latency_percentiles():
@@ -305,15 +305,15 @@ def test_attitude_target_takes_over_while_it_arrives():
         d.process([(clock(), AttitudeTarget(q_d, (0.0, 0.0, 0.0), 0))])
         t = _feed(d, clock, 1, t)
         if k == 0:
-            assert d.override_active
+            assert d.override.active
     assert d.pipeline.last.ref.q_d == pytest.approx(q_d)
     # silence for longer than link.attitude_target_timeout_s: back to the configured hold
     t = _feed(d, clock, int(CFG.link.attitude_target_timeout_s / 0.004) + 2, t)
-    assert not d.override_active
+    assert not d.override.active
     assert d.pipeline.last.ref.q_d == quat.IDENTITY
     # a malformed target is rejected, not used
     d.process([(clock(), AttitudeTarget((math.nan, 0, 0, 0), (0.0, 0.0, 0.0), 0))])
-    assert not d.override_active and d.rejected_by_reason["attitude-target"] == 1
+    assert not d.override.active and d.rejected_by_reason["attitude-target"] == 1
 
 
 def test_vehicle_time_counts_vehicle_time_and_summary_is_exact(tmp_path):
@@ -444,7 +444,7 @@ def test_deadline_config_overrides_the_period():
     cfg = replace(CFG, failsafe=replace(CFG.failsafe, deadline_s=0.010))
     d, _, clock = _daemon(cfg=cfg, send_cost_ns=5 * MS)
     _feed(d, clock, 4, 1.0)
-    assert d.deadline_misses == 0
+    assert d.counters.deadline_misses == 0
 
 
 def test_systemd_unit_runs_a_valid_command_line():
@@ -481,9 +481,9 @@ def test_samples_from_before_arming_are_answered_but_not_timed():
     d.set_armed(True, "test")
     d.process([(old_rx, AttitudeSample(1.0, Q0))])
     assert link.controls[-1][0] == 1_000_000  # answered (a lockstep vehicle waits for it)
-    assert d.deadline_misses == 0 and d.hist.count == 0 and d.cycles == 1
+    assert d.counters.deadline_misses == 0 and d.answerer.hist.count == 0 and d.counters.cycles == 1
     _feed(d, clock, 3, 1.004)
-    assert d.hist.count == 3
+    assert d.answerer.hist.count == 3
 
 
 def test_duration_is_the_daemons_clock_and_ends_when_the_vehicle_has_gone(tmp_path):
@@ -504,8 +504,8 @@ def test_a_sample_stamped_far_ahead_is_rejected_and_does_not_end_the_run(tmp_pat
     assert len(link.controls) == n  # not answered: its stamp would run ahead of the vehicle
     assert not d.stop_requested
     _feed(d, clock, 50, t)
-    assert d.vehicle_time_s == pytest.approx(0.396, abs=1e-6) and not d.stop_requested
-    assert d.last_stamp_us < (t + 1.0) * 1e6
+    assert d.times.vehicle_time_s == pytest.approx(0.396, abs=1e-6) and not d.stop_requested
+    assert d.answerer.last_stamp_us < (t + 1.0) * 1e6
 
 
 def test_vehicle_restart_keeps_the_durations_right(tmp_path):
@@ -561,7 +561,7 @@ def test_a_30_ms_gap_coasts_zero_torque_and_keeps_estimator_and_controller():
     n_ctl = len(link.controls)
     clock.advance(30 * MS - PERIOD_NS)  # the next sample is 30 ms after the last
     d.tick(clock())
-    assert d.stale.events == 1 and d.coasting and not d.healthy
+    assert d.stale.events == 1 and d.failsafe.coasting and not d.healthy
     assert link.controls[-1][1] == (0.0, 0.0, 0.0) and len(link.controls) == n_ctl + 1
     tau, t_told = spy.told[-1]
     assert tau == (0.0, 0.0, 0.0)  # the estimator hears that zero is applied, in vehicle time
@@ -569,7 +569,7 @@ def test_a_30_ms_gap_coasts_zero_torque_and_keeps_estimator_and_controller():
     assert d.pipeline.controller.integral == integral  # not reset
     _feed(d, clock, 5, round(t + 0.026, 6), q=Q_NEAR)
     assert spy.estimator_resets == 0 and spy.controller_resets == 0
-    assert not d.coasting and d.healthy and d.stale.events == 1
+    assert not d.failsafe.coasting and d.healthy and d.stale.events == 1
     est = d.pipeline.last.estimate
     assert est is not None and est.healthy
     assert any(abs(c) > 0.0 for c in link.controls[-1][1])  # control goes on
@@ -587,11 +587,11 @@ def test_a_2_s_gap_resets_estimator_and_controller_after_the_coast_time():
     assert last_rx is not None
     while clock() < last_rx + coast_ns - 10 * MS:  # coasting: zeros at 10 Hz, state kept
         d.tick(clock.advance(10 * MS))
-    assert d.coasting and spy.estimator_resets == 0 and spy.controller_resets == 0
+    assert d.failsafe.coasting and spy.estimator_resets == 0 and spy.controller_resets == 0
     assert d.next_wakeup_ns() <= last_rx + coast_ns + 1  # the loop wakes for the coast end
     while clock() < last_rx + 2000 * MS:
         d.tick(clock.advance(10 * MS))
-    assert not d.coasting and spy.estimator_resets == 1 and spy.controller_resets >= 1
+    assert not d.failsafe.coasting and spy.estimator_resets == 1 and spy.controller_resets >= 1
     assert d.pipeline.controller.integral == (0.0, 0.0, 0.0)
     assert all(c == (0.0, 0.0, 0.0) for _, c in link.controls[-15:])
     _feed(d, clock, 5, t + 2.0)  # back: a fresh start
@@ -607,7 +607,7 @@ def test_coast_zero_resets_at_the_stale_timeout():
     spy = _Spy(d)
     clock.advance(20 * MS)
     d.tick(clock())
-    assert d.stale.events == 1 and not d.coasting and spy.estimator_resets == 1
+    assert d.stale.events == 1 and not d.failsafe.coasting and spy.estimator_resets == 1
 
 
 def test_a_vehicle_clock_restart_while_coasting_resets_at_once():
@@ -618,7 +618,7 @@ def test_a_vehicle_clock_restart_while_coasting_resets_at_once():
     spy = _Spy(d)
     clock.advance(40 * MS)
     d.tick(clock())
-    assert d.coasting
+    assert d.failsafe.coasting
     _feed(d, clock, 5, 0.2)
-    assert spy.estimator_resets == 1 and d.rejected == 0 and not d.coasting
+    assert spy.estimator_resets == 1 and d.counters.rejected == 0 and not d.failsafe.coasting
     assert link.controls[-1][0] == round((0.2 + 4 * 0.004) * 1e6)

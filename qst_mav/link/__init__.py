@@ -38,6 +38,7 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_RESULT_ACCEPTED = 0
 MSG_ID_ATTITUDE_QUATERNION = 31
 MSG_ID_HIGHRES_IMU = 105
+MSG_ID_SIM_STATE = 108
 MAV_RESULT_NAMES = {
     0: "ACCEPTED",
     1: "TEMPORARILY_REJECTED",
@@ -91,6 +92,15 @@ class AttitudeTarget:
     q: Quat
     omega_rad_s: Vec3
     type_mask: int
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleTruth:
+    """A simulator's ground truth (SIM_STATE: ``q1..q4`` = w, x, y, z, ``xgyro..zgyro``), when
+    the vehicle sends it: reported (``final_error_true_deg``), never used for control."""
+
+    q: Quat
+    omega_rad_s: Vec3
 
 
 @dataclass(frozen=True, slots=True)

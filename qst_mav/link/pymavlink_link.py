@@ -49,6 +49,7 @@ from qst_mav.link import (
     LinkStats,
     TimesyncReply,
     VehicleHeartbeat,
+    VehicleTruth,
 )
 from qst_mav.quat import Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
@@ -273,6 +274,7 @@ class PymavlinkLink:
             m.MAVLink_command_ack_message: self._on_ack,
             m.MAVLink_timesync_message: self._on_timesync,
             m.MAVLink_set_attitude_target_message: self._on_attitude_target,
+            m.MAVLink_sim_state_message: self._on_sim_state,
         }
 
     def _from_target(self, msg: Any) -> bool:
@@ -292,6 +294,11 @@ class PymavlinkLink:
         fu = msg.fields_updated
         if self._from_target(msg) and (fu == 0 or fu & _GYRO_FIELDS == _GYRO_FIELDS):
             out.append((rx_ns, GyroSample(msg.time_usec * 1e-6, (msg.xgyro, msg.ygyro, msg.zgyro))))
+
+    def _on_sim_state(self, msg: Any, rx_ns: int, out: list[tuple[int, object]]) -> None:
+        if self._from_target(msg):
+            q = (msg.q1, msg.q2, msg.q3, msg.q4)
+            out.append((rx_ns, VehicleTruth(q, (msg.xgyro, msg.ygyro, msg.zgyro))))
 
     def _on_heartbeat(self, msg: Any, rx_ns: int, out: list[tuple[int, object]]) -> None:
         h = msg._header
