@@ -32,7 +32,8 @@ import numpy as np
 from qst_mav import cliargs, quat
 
 if TYPE_CHECKING:
-    from qst_mav.config import DisturbanceConfig
+    from qst_mav.config import Config, DisturbanceConfig
+    from qst_mav.daemon import Daemon
 
 log = logging.getLogger("qst_mav.demo")
 
@@ -112,55 +113,70 @@ def plot(
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(3, 1, figsize=(10, 9), sharex=True)
-    colors = ("tab:blue", "tab:orange", "tab:green")
-    names = ("roll", "pitch", "yaw")
     tc = cycles["t_s"] - t0_s
-    eu_c = _euler_deg(cycles["q_w"], cycles["q_x"], cycles["q_y"], cycles["q_z"])
-    eu_d = _euler_deg(cycles["qd_w"], cycles["qd_x"], cycles["qd_y"], cycles["qd_z"])
-    ax = axes[0]
+    tt, keep = None, None
     if truth is not None:
         tt = truth["t_s"] - t0_s
         keep = tt >= tc[0]
+    _plot_attitude(axes[0], truth, cycles, tc, tt, keep)
+    _plot_rates(axes[1], truth, cycles, tc, tt, keep)
+    _plot_torques(axes[2], truth, cycles, tc, tt, keep)
+    for ax in axes:
+        ax.legend(ncol=2, fontsize=7, loc="upper right")
+    axes[2].set_xlabel("time since control started (s)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+_COLORS = ("tab:blue", "tab:orange", "tab:green")
+
+
+def _plot_attitude(ax: Any, truth: Any, cycles: Any, tc: Any, tt: Any, keep: Any) -> None:
+    names = ("roll", "pitch", "yaw")
+    eu_c = _euler_deg(cycles["q_w"], cycles["q_x"], cycles["q_y"], cycles["q_z"])
+    eu_d = _euler_deg(cycles["qd_w"], cycles["qd_x"], cycles["qd_y"], cycles["qd_z"])
+    if truth is not None:
         eu_t = _euler_deg(truth["q_w"], truth["q_x"], truth["q_y"], truth["q_z"])
         for i in range(3):
-            ax.plot(tt[keep], eu_t[keep, i], color=colors[i], label=f"{names[i]} (SITL truth)")
+            ax.plot(tt[keep], eu_t[keep, i], color=_COLORS[i], label=f"{names[i]} (SITL truth)")
     for i in range(3):
-        ax.plot(tc, eu_c[:, i], "--", color=colors[i], lw=0.8, label=f"{names[i]} (daemon)")
+        ax.plot(tc, eu_c[:, i], "--", color=_COLORS[i], lw=0.8, label=f"{names[i]} (daemon)")
         ax.plot(tc, eu_d[:, i], ":", color="k", lw=0.8)
     ax.set_ylabel("attitude (deg)")
-    ax.legend(ncol=2, fontsize=7, loc="upper right")
-    ax = axes[1]
+
+
+def _plot_rates(ax: Any, truth: Any, cycles: Any, tc: Any, tt: Any, keep: Any) -> None:
     if truth is not None:
         for i, a in enumerate("xyz"):
             ax.plot(
-                tt[keep], truth[f"omega_{a}_rad_s"][keep], color=colors[i], label=f"omega_{a} truth"
+                tt[keep],
+                truth[f"omega_{a}_rad_s"][keep],
+                color=_COLORS[i],
+                label=f"omega_{a} truth",
             )
     for i, a in enumerate("xyz"):
         ax.plot(
-            tc, cycles[f"omega_{a}_rad_s"], "--", color=colors[i], lw=0.8, label=f"omega_{a} est."
+            tc, cycles[f"omega_{a}_rad_s"], "--", color=_COLORS[i], lw=0.8, label=f"omega_{a} est."
         )
     ax.set_ylabel("body rate (rad/s)")
-    ax.legend(ncol=2, fontsize=7, loc="upper right")
-    ax = axes[2]
+
+
+def _plot_torques(ax: Any, truth: Any, cycles: Any, tc: Any, tt: Any, keep: Any) -> None:
     for i, a in enumerate("xyz"):
-        ax.plot(tc, cycles[f"tau_{a}_nm"], color=colors[i], lw=0.8, label=f"tau_{a} commanded")
+        ax.plot(tc, cycles[f"tau_{a}_nm"], color=_COLORS[i], lw=0.8, label=f"tau_{a} commanded")
     if truth is not None:
         for i, a in enumerate("xyz"):
             ax.plot(
                 tt[keep],
                 truth[f"tau_{a}_nm"][keep],
                 ":",
-                color=colors[i],
+                color=_COLORS[i],
                 lw=0.8,
                 label=f"tau_{a} applied",
             )
     ax.set_ylabel("torque (N m)")
-    ax.set_xlabel("time since control started (s)")
-    ax.legend(ncol=2, fontsize=7, loc="upper right")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -204,14 +220,7 @@ class DemoError(RuntimeError):
 
 
 def _run(args: argparse.Namespace, console: Any) -> int:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
     from qst_mav import config
-    from qst_mav.control.reference import parse_reference
-    from qst_mav.daemon import Daemon, DaemonOptions, SignalStop, setup_logging
-    from qst_mav.link import LinkError, open_link
-    from qst_mav.pipeline import ControlPipeline
-    from sitl.harness import SitlError, SitlProcess
 
     if args.config:
         cfg_path = cliargs.config_file(args.config)
@@ -225,96 +234,16 @@ def _run(args: argparse.Namespace, console: Any) -> int:
     cliargs.positive(args.tolerance_deg, "--tolerance-deg")
     cliargs.seed(args.seed)
     out = cliargs.output_dir(args.out_dir, "--out-dir")
-    q0 = cfg.experiment.initial_attitude
-    e0 = math.degrees(quat.angle_between(q0, quat.IDENTITY))
-    r0, p0, y0 = (math.degrees(v) for v in quat.to_euler(q0))
-    console.print(
-        f"[bold]qst-mav demo[/]: {cfg_path.name} (controller {cfg.controller.kind}), the "
-        f"paper's stabilisation from q = "
-        f"({q0[0]:.3f}, {q0[1]:.3f}, {q0[2]:.3f}, {q0[3]:.3f}) "
-        f"(roll {r0:.1f}, pitch {p0:.1f}, yaw {y0:.1f} deg; {e0:.1f} deg from level), "
-        f"{duration:g} s in real time; {disturbances(cfg.disturbance, duration)}"
-    )
+    e0 = _announce(console, cfg_path, cfg, duration)
     truth_path = out / "ground_truth.csv"
-    sitl_args = [
-        "--config",
-        str(cfg_path.resolve()),
-        "--initial-attitude",
-        ",".join(f"{v:.9f}" for v in q0),
-        "--seed",
-        str(args.seed),
-        "--log",
-        str(truth_path.resolve()),
-    ]
-    summary: dict[str, Any]
-    try:
-        with SitlProcess(sitl_args, timeout_s=30.0) as sitl:
-            cfg_link = cfg
-            pipeline = ControlPipeline.from_config(cfg_link, parse_reference("hold", cfg_link))
-            link = open_link(
-                "pymavlink",
-                sitl.connection_string,
-                baud=cfg.link.baud,
-                source_system=cfg.link.source_system,
-                source_component=cfg.link.source_component,
-                target_system=cfg.link.target_system,
-                tlog_path=out / "traffic.tlog",
-            )
-            progress = Progress(
-                TextColumn("[progress.description]{task.description}"),
-                BarColumn(),
-                TextColumn("{task.completed:5.1f}/{task.total:g} s"),
-                TextColumn("error {task.fields[err]}"),
-                TimeElapsedColumn(),
-                console=console,
-                auto_refresh=False,  # drawn from the loop between cycles: no render thread
-            )
-            task = progress.add_task("flying", total=duration, err="   -   ")
-            holder: dict[str, Daemon] = {}
-
-            def on_progress(t_s: float) -> None:
-                d = holder.get("d")
-                fe = d.final_error_est_deg if d is not None else None
-                progress.update(
-                    task,
-                    completed=min(t_s, duration),
-                    err=f"{fe:6.2f} deg" if fe is not None else "   -   ",
-                    refresh=True,
-                )
-
-            d = Daemon(
-                cfg,
-                link,
-                pipeline,
-                DaemonOptions(
-                    duration_s=duration,
-                    arm=True,
-                    log_dir=out,
-                    progress=on_progress,
-                    wall_timeout_s=duration + 30.0,
-                ),
-            )
-            holder["d"] = d
-            with progress, SignalStop(d):
-                # logging inside the live display, so warnings print above the bar
-                setup_logging(logging.WARNING, stream=sys.stderr)
-                summary = d.run()
-            progress.update(task, completed=duration)
-    except (SitlError, LinkError, OSError) as exc:
-        raise DemoError(str(exc)) from None
+    summary = _fly(cfg, _sitl_args(cfg_path, cfg, args.seed, truth_path), duration, out, console)
     (out / "summary.json").write_text(json.dumps(summary) + "\n", encoding="utf-8")
     cycles = _read(out / "cycles.csv")
     if cycles["t_s"].size < 2:
         raise DemoError(f"the daemon ran {cycles['t_s'].size} control cycles; see the log above")
     t0 = float(cycles["t_s"][0])
     truth = _read(truth_path) if truth_path.is_file() else None
-    if truth is not None:
-        keep = truth["t_s"] >= t0
-        t_err = truth["t_s"][keep]
-        q = np.stack([truth[k][keep] for k in ("q_w", "q_x", "q_y", "q_z")], axis=1)
-        err = np.degrees(2.0 * np.arccos(np.clip(np.abs(q[:, 0]), 0.0, 1.0)))
-    else:
-        t_err, err = cycles["t_s"], cycles["error_deg"]
+    t_err, err = _true_error(truth, cycles, t0)
     ok, worst, settle = check_convergence(t_err, err, args.tolerance_deg)
     png = out / "demo.png"
     verdict = "converged" if ok else "did NOT converge"
@@ -327,17 +256,7 @@ def _run(args: argparse.Namespace, console: Any) -> int:
         f"{disturbances(cfg.disturbance, duration)}",
         t0,
     )
-    console.print(
-        f"cycles {summary['cycles']}, latency p50 {summary['latency_us_p50']} us / p99 "
-        f"{summary['latency_us_p99']} us, deadline misses {summary['deadline_misses']}, "
-        f"stale events {summary['stale_events']}, rejected samples {summary['rejected_samples']}"
-    )
-    settle_txt = f"{settle - t0:.2f} s" if settle is not None else "never"
-    console.print(
-        f"true error: {e0:.1f} deg at start, worst {worst:.2f} deg over the final window, "
-        f"{float(err[-1]):.2f} deg at the end; under {args.tolerance_deg:g} deg to stay after "
-        f"{settle_txt}"
-    )
+    _print_results(console, summary, e0, worst, float(err[-1]), settle, t0, args.tolerance_deg)
     console.print(f"plot: {png.resolve()}")
     console.print(f"logs: {(out / 'cycles.csv').resolve()}, {(out / 'traffic.tlog').resolve()}")
     if not ok:
@@ -348,3 +267,123 @@ def _run(args: argparse.Namespace, console: Any) -> int:
         )
         return 1
     return 0
+
+
+def _announce(console: Any, cfg_path: Path, cfg: Config, duration: float) -> float:
+    """The first line: config, start attitude, duration, disturbances; the start's error."""
+    q0 = cfg.experiment.initial_attitude
+    e0 = math.degrees(quat.angle_between(q0, quat.IDENTITY))
+    r0, p0, y0 = (math.degrees(v) for v in quat.to_euler(q0))
+    console.print(
+        f"[bold]qst-mav demo[/]: {cfg_path.name} (controller {cfg.controller.kind}), the "
+        f"paper's stabilisation from q = "
+        f"({q0[0]:.3f}, {q0[1]:.3f}, {q0[2]:.3f}, {q0[3]:.3f}) "
+        f"(roll {r0:.1f}, pitch {p0:.1f}, yaw {y0:.1f} deg; {e0:.1f} deg from level), "
+        f"{duration:g} s in real time; {disturbances(cfg.disturbance, duration)}"
+    )
+    return e0
+
+
+def _sitl_args(cfg_path: Path, cfg: Config, seed: int, truth_path: Path) -> list[str]:
+    return [
+        "--config",
+        str(cfg_path.resolve()),
+        "--initial-attitude",
+        ",".join(f"{v:.9f}" for v in cfg.experiment.initial_attitude),
+        "--seed",
+        str(seed),
+        "--log",
+        str(truth_path.resolve()),
+    ]
+
+
+class _ProgressBar:
+    """The live bar: vehicle time flown and the daemon's estimated error."""
+
+    def __init__(self, console: Any, duration: float) -> None:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.duration = duration
+        self.progress = Progress(
+            TextColumn("[progress.description]{task.description}"),
+            BarColumn(),
+            TextColumn("{task.completed:5.1f}/{task.total:g} s"),
+            TextColumn("error {task.fields[err]}"),
+            TimeElapsedColumn(),
+            console=console,
+            auto_refresh=False,  # drawn from the loop between cycles: no render thread
+        )
+        self.task = self.progress.add_task("flying", total=duration, err="   -   ")
+        self.daemon: Daemon | None = None
+
+    def __call__(self, t_s: float) -> None:
+        fe = self.daemon.final_error_est_deg if self.daemon is not None else None
+        self.progress.update(
+            self.task,
+            completed=min(t_s, self.duration),
+            err=f"{fe:6.2f} deg" if fe is not None else "   -   ",
+            refresh=True,
+        )
+
+
+def _fly(
+    cfg: Config, sitl_args: list[str], duration: float, out: Path, console: Any
+) -> dict[str, Any]:
+    """The SITL and the daemon (the same builder as ``qst-mav run``); the daemon's summary."""
+    from qst_mav.daemon import DaemonOptions, SignalStop, build_daemon, setup_logging
+    from qst_mav.link import LinkError
+    from sitl.harness import SitlError, SitlProcess
+
+    bar = _ProgressBar(console, duration)
+    options = DaemonOptions(
+        duration_s=duration,
+        arm=True,
+        log_dir=out,
+        progress=bar,
+        wall_timeout_s=duration + 30.0,
+    )
+    try:
+        with SitlProcess(sitl_args, timeout_s=30.0) as sitl:
+            d = build_daemon(cfg, connect=sitl.connection_string, options=options)
+            bar.daemon = d
+            with bar.progress, SignalStop(d):
+                # logging inside the live display, so warnings print above the bar
+                setup_logging(logging.WARNING, stream=sys.stderr)
+                summary = d.run()
+            bar.progress.update(bar.task, completed=duration)
+    except (SitlError, LinkError, OSError) as exc:
+        raise DemoError(str(exc)) from None
+    return summary
+
+
+def _true_error(
+    truth: dict[str, np.ndarray] | None, cycles: dict[str, np.ndarray], t0: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(t, error deg) from the SITL's ground truth after ``t0``, else the daemon's estimate."""
+    if truth is None:
+        return cycles["t_s"], cycles["error_deg"]
+    keep = truth["t_s"] >= t0
+    q = np.stack([truth[k][keep] for k in ("q_w", "q_x", "q_y", "q_z")], axis=1)
+    return truth["t_s"][keep], np.degrees(2.0 * np.arccos(np.clip(np.abs(q[:, 0]), 0.0, 1.0)))
+
+
+def _print_results(
+    console: Any,
+    summary: dict[str, Any],
+    e0: float,
+    worst: float,
+    last: float,
+    settle: float | None,
+    t0: float,
+    tolerance_deg: float,
+) -> None:
+    console.print(
+        f"cycles {summary['cycles']}, latency p50 {summary['latency_us_p50']} us / p99 "
+        f"{summary['latency_us_p99']} us, deadline misses {summary['deadline_misses']}, "
+        f"stale events {summary['stale_events']}, rejected samples {summary['rejected_samples']}"
+    )
+    settle_txt = f"{settle - t0:.2f} s" if settle is not None else "never"
+    console.print(
+        f"true error: {e0:.1f} deg at start, worst {worst:.2f} deg over the final window, "
+        f"{last:.2f} deg at the end; under {tolerance_deg:g} deg to stay after {settle_txt}"
+    )

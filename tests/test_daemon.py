@@ -622,3 +622,128 @@ def test_a_vehicle_clock_restart_while_coasting_resets_at_once():
     _feed(d, clock, 5, 0.2)
     assert spy.estimator_resets == 1 and d.counters.rejected == 0 and not d.failsafe.coasting
     assert link.controls[-1][0] == round((0.2 + 4 * 0.004) * 1e6)
+
+
+# ---- the run's lifetime (issue 16) -----------------------------------------------------------
+
+
+def _stream_then_stop(d: Daemon, link: FakeLink, clock: FakeClock, n: int, t0_s: float = 1.0):
+    """The vehicle streams n samples at 250 Hz (one per poll, 4 ms apart), then nothing."""
+
+    def poll(lk: FakeLink) -> None:
+        k = len(lk.controls)
+        if k < n:
+            clock.advance(PERIOD_NS)
+            lk.script.append([(clock(), AttitudeSample(round(t0_s + 0.004 * k, 6), Q0))])
+
+    link.on_poll = poll
+
+
+def test_a_vehicle_that_never_comes_back_ends_the_run_with_exit_3(caplog):
+    from qst_mav.daemon import EXIT_VEHICLE_LOST, exit_status
+
+    d, link, clock = _daemon(give_up_s=7.0)
+    _stream_then_stop(d, link, clock, 250)  # 1 s of samples
+    t_start = clock()
+    with caplog.at_level("WARNING", logger="qst_mav.daemon"):
+        summary = d.run()
+    assert summary["end_reason"] == "vehicle-lost"
+    assert exit_status(summary) == EXIT_VEHICLE_LOST == 3
+    last_rx = t_start + 250 * PERIOD_NS
+    assert clock() - last_rx == pytest.approx(7e9, abs=5 * MS)  # gave up on time
+    assert summary["vehicle_lost_s"] == pytest.approx(7.0, abs=0.01)
+    # a warning every 2 s while it lasted, saying for how long
+    lines = [r.getMessage() for r in caplog.records if "telemetry stale" in r.getMessage()]
+    assert [ln.split("for ")[1].split(" s")[0] for ln in lines] == ["2.0", "4.0", "6.0"]
+    assert all("giving up after 7 s" in ln for ln in lines)
+    assert any("vehicle lost" in r.getMessage() for r in caplog.records)
+    assert link.controls[-1][1] == (0.0, 0.0, 0.0)
+
+
+def test_no_sample_at_all_gives_up_too():
+    d, _link, clock = _daemon(give_up_s=3.0)
+    t0 = clock()
+    summary = d.run()
+    assert summary["end_reason"] == "vehicle-lost" and summary["cycles"] == 0
+    assert clock() - t0 == pytest.approx(3e9, abs=5 * MS)
+
+
+def test_duration_over_with_the_vehicle_gone_is_vehicle_lost_and_not_with_it_back():
+    from qst_mav.daemon import exit_status
+
+    d, link, clock = _daemon(duration_s=5.0)
+    _stream_then_stop(d, link, clock, 250)
+    s = d.run()
+    assert s["end_reason"] == "duration" and exit_status(s) == 3
+    assert s["vehicle_lost_s"] == pytest.approx(4.0, abs=0.01)
+    d, link, clock = _daemon(duration_s=2.0)
+    _stream_then_stop(d, link, clock, 10_000)  # streaming to the end
+    s = d.run()
+    assert s["end_reason"] == "duration" and s["vehicle_lost_s"] is None and exit_status(s) == 0
+    # a gap shorter than the coast time at the end is not a lost vehicle
+    d, link, clock = _daemon(duration_s=1.1)
+    _stream_then_stop(d, link, clock, 250)
+    s = d.run()
+    assert s["stale_events"] == 1 and s["vehicle_lost_s"] is None and exit_status(s) == 0
+
+
+def test_timeout_bounds_the_wall_time_and_a_signal_stop_exits_zero():
+    from qst_mav.daemon import exit_status
+
+    d, link, clock = _daemon(wall_timeout_s=2.5, vehicle_time_s=100.0)
+    _stream_then_stop(d, link, clock, 10_000)
+    t0 = clock()
+    s = d.run()
+    assert s["end_reason"] == "timeout" and exit_status(s) == 0
+    assert clock() - t0 == pytest.approx(2.5e9, abs=PERIOD_NS + MS)
+    d, link, clock = _daemon(give_up_s=None)
+    _stream_then_stop(d, link, clock, 100)
+
+    def stop_later(lk: FakeLink, poll=link.on_poll) -> None:
+        poll(lk)
+        if clock() > 10**12 + 30 * 10**9:  # 30 s of silence: never gives up, a signal ends it
+            d.stop_requested = True
+
+    link.on_poll = stop_later
+    s = d.run()
+    assert s["end_reason"] == "signal" and s["vehicle_lost_s"] > 29.0 and exit_status(s) == 0
+
+
+def test_true_error_from_the_vehicles_sim_state_beside_the_estimate():
+    from qst_mav.link import VehicleTruth
+
+    d, _link, clock = _daemon()
+    assert d.summary()["final_error_true_deg"] is None
+    _feed(d, clock, 50, 1.0, q=Q_NEAR)
+    s = d.summary()
+    assert s["final_error_true_deg"] is None and s["final_error_est_deg"] is not None
+    # the truth 3 deg of roll off the hold reference (identity), whatever the estimate says
+    q_true = quat.from_euler(math.radians(3.0), 0.0, 0.0)
+    d.process([(clock(), VehicleTruth(q_true, (0.0, 0.0, 0.0)))])
+    _feed(d, clock, 1, 1.2, q=Q_NEAR)
+    s = d.summary()
+    assert s["final_error_true_deg"] == pytest.approx(3.0, abs=1e-9)
+    assert s["final_error_est_deg"] == pytest.approx(
+        math.degrees(quat.angle_between(Q_NEAR, quat.IDENTITY)), abs=0.5
+    )
+    d.process([(clock(), VehicleTruth((math.nan, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))])
+    assert d.summary()["final_error_true_deg"] is None  # a bad truth is not reported
+    json.dumps(d.summary(), allow_nan=False)
+
+
+def test_the_override_lapses_on_vehicle_time_not_on_a_pause_of_ours():
+    """A lockstep vehicle (or a loaded machine) pausing the stream for longer than the
+    timeout does not end the ground station's override; vehicle time passing does."""
+    d, _, clock = _daemon()
+    t = _feed(d, clock, 5, 1.0)
+    q_d = quat.from_euler(math.radians(10), 0.0, 0.0)
+    d.process([(clock(), AttitudeTarget(q_d, (0.0, 0.0, 0.0), 0))])
+    timeout_ns = int(CFG.link.attitude_target_timeout_s * 1e9)
+    d.tick(clock.advance(3 * timeout_ns))  # our clock runs on, the vehicle's does not
+    t = _feed(d, clock, 1, t)
+    assert d.override.active and d.pipeline.last.ref.q_d == pytest.approx(q_d)
+    n = int(CFG.link.attitude_target_timeout_s / 0.004)
+    _feed(d, clock, n - 2, t)  # just under the timeout of vehicle time since the target
+    assert d.override.active
+    _feed(d, clock, 4, round(t + 0.004 * (n - 2), 6))
+    assert not d.override.active and d.pipeline.last.ref.q_d == quat.IDENTITY

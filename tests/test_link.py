@@ -382,3 +382,26 @@ def test_nan_in_samples_passes_through_to_the_gate():
 def test_tlog_path_unwritable(tmp_path: Path):
     with pytest.raises(OSError):
         _link(9, tlog_path=tmp_path / "no" / "such" / "dir.tlog")
+
+
+def test_sim_state_becomes_the_vehicles_truth_and_only_from_the_vehicle():
+    from qst_mav.link import VehicleTruth
+
+    with FakeVehicle() as v:
+        link = _link(v.port)
+        link.wait_vehicle(3.0)
+        q = (0.9, 0.1, -0.3, 0.2)  # SIM_STATE q1..q4 = w, x, y, z (a float32 each)
+        other = mavlink.MAVLink(v, srcSystem=7, srcComponent=1)
+        with v.lock:  # another system's ground truth is not this vehicle's
+            other.send(
+                other.sim_state_encode(
+                    1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+                )
+            )
+        v.send(
+            v.out.sim_state_encode(*q, 0, 0, 0, 0, 0, 0, 0.5, -0.25, 2.0, 0, 0, 0, 0, 0, 0, 0, 0)
+        )
+        evs = _collect(link, lambda o: any(isinstance(e, VehicleTruth) for e in o))
+        (t,) = [e for e in evs if isinstance(e, VehicleTruth)]
+        assert t.q == pytest.approx(q, rel=1e-6) and t.omega_rad_s == (0.5, -0.25, 2.0)
+        link.close()

@@ -32,6 +32,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "backend. Default: link.connect",
     )
     p.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    _add_flight_arguments(p)
+    _add_output_arguments(p)
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="run under SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE)",
+    )
+    p.add_argument("--cpu", type=int, metavar="N", help="pin the daemon to CPU N")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def _add_flight_arguments(p: argparse.ArgumentParser) -> None:
+    """What to fly and when the run ends."""
     p.add_argument(
         "--reference",
         default="hold",
@@ -45,6 +59,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="stop S s (the daemon's clock) after the first valid sample, even if the "
         "vehicle has gone (default: run)",
+    )
+    p.add_argument(
+        "--vehicle-time",
+        type=float,
+        metavar="S",
+        help="stop after S s of vehicle time flown (lockstep runs, where the vehicle's clock "
+        "is not ours; combine with --timeout to bound the wall time too)",
     )
     p.add_argument(
         "--timeout",
@@ -62,12 +83,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         f"stopped and did not come back); 0: never (default {DEFAULT_GIVE_UP_S:g})",
     )
     p.add_argument(
-        "--vehicle-time",
-        type=float,
-        metavar="S",
-        help="stop after S s of vehicle time flown (lockstep runs, where the vehicle's clock "
-        "is not ours; combine with --duration to bound the wall time too)",
+        "--arm",
+        action="store_true",
+        help="send MAV_CMD_COMPONENT_ARM_DISARM (arm) after the handshake",
     )
+
+
+def _add_output_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--log", metavar="DIR", help="write DIR/cycles.csv (every cycle) and DIR/traffic.tlog"
     )
@@ -78,19 +100,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="MAVLink 2 signing; key = SHA-256 of the file's stripped contents; unsigned "
         "incoming packets are rejected and counted",
     )
-    p.add_argument(
-        "--arm",
-        action="store_true",
-        help="send MAV_CMD_COMPONENT_ARM_DISARM (arm) after the handshake",
-    )
-    p.add_argument(
-        "--rt-priority",
-        type=int,
-        metavar="N",
-        help="run under SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE)",
-    )
-    p.add_argument("--cpu", type=int, metavar="N", help="pin the daemon to CPU N")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
 def check_args(args: argparse.Namespace, cfg: Config) -> str:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import gc
 import logging
-import math
 import os
 import time
 from collections.abc import Callable
@@ -22,7 +21,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from qst_mav.daemon.cycle import ZERO3, CycleAnswerer
-from qst_mav.daemon.housekeeping import Counters, Housekeeping, finite_or_none
+from qst_mav.daemon.housekeeping import (
+    Counters,
+    Housekeeping,
+    finite_or_none,
+    log_loop_stats,
+    true_error_deg,
+)
 from qst_mav.daemon.lifetime import (
     DEFAULT_GIVE_UP_S,
     END_SIGNAL,
@@ -50,7 +55,6 @@ from qst_mav.pipeline import (
     ControlPipeline,
     CycleResult,
 )
-from qst_mav.quat import angle_between, normalize
 from qst_mav.samples import AttitudeSample, GyroSample
 
 if TYPE_CHECKING:
@@ -362,28 +366,7 @@ class Daemon:
             self.tick(clock())
         if self.end_reason is None:
             self.end_reason = END_SIGNAL
-        self._log_cpu(cpu0, wall0)
-
-    def _log_cpu(self, cpu0: os.times_result, wall0: int) -> None:
-        cpu1 = os.times()
-        wall_s = (self.clock_ns() - wall0) / NS
-        user = cpu1.user - cpu0.user
-        system = cpu1.system - cpu0.system
-        cpu_fraction = (user + system) / wall_s if wall_s > 0 else 0.0
-        c = self.counters
-        log.info(
-            "loop: %d cycles in %.2f s, cpu %.1f %% of one core (user %.2f s, system %.2f s)"
-            "; %d samples superseded before they were answered; deadline misses: %d slow "
-            "cycles, %d superseded samples that waited longer",
-            c.cycles,
-            wall_s,
-            100.0 * cpu_fraction,
-            user,
-            system,
-            c.superseded,
-            c.slow_cycles,
-            c.deadline_misses - c.slow_cycles,
-        )
+        log_loop_stats(self.counters, cpu0, (self.clock_ns() - wall0) / NS)
 
     def shutdown(self) -> None:
         """A zero command answering the last sample (if armed), logs flushed, link closed."""
@@ -407,15 +390,6 @@ class Daemon:
             if signing is not None and signing.save_error:
                 log.warning("%s: a restarted daemon may accept a replay", signing.save_error)
 
-    def final_error_true_deg(self) -> float | None:
-        """The vehicle's true attitude (its latest SIM_STATE) against the last reference."""
-        truth, ref = self.truth, self.answerer.last_ref
-        if truth is None or ref is None or not all(math.isfinite(v) for v in truth.q):
-            return None
-        if sum(v * v for v in truth.q) < 0.25:
-            return None  # not a rotation: nothing to report
-        return math.degrees(angle_between(normalize(truth.q), ref.q_d))
-
     def summary(self) -> dict[str, Any]:
         """The run's numbers, with exactly :data:`~qst_mav.daemon.housekeeping.SUMMARY_KEYS`."""
         c, hist = self.counters, self.answerer.hist
@@ -428,7 +402,9 @@ class Daemon:
             "latency_us_p99": hist.percentile(99.0),
             "deadline_misses": c.deadline_misses,
             "final_error_est_deg": finite_or_none(self.answerer.final_error_est_deg),
-            "final_error_true_deg": finite_or_none(self.final_error_true_deg()),
+            "final_error_true_deg": finite_or_none(
+                true_error_deg(self.truth, self.answerer.last_ref)
+            ),
             "duration_s": round(self.times.received_s(), 6),
             "vehicle_time_s": round(self.times.vehicle_time_s, 6),
             "end_reason": self.end_reason,

@@ -4,15 +4,23 @@ progress report, and ``summary.json``'s numbers (:data:`SUMMARY_KEYS`)."""
 
 from __future__ import annotations
 
+import logging
 import math
+import os
 from array import array
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from qst_mav.cycles_csv import CSV_COLUMNS, ROW_FORMAT
 from qst_mav.daemon.timebase import NS
-from qst_mav.link import Link
+from qst_mav.link import Link, VehicleTruth
+from qst_mav.quat import angle_between, normalize
+
+if TYPE_CHECKING:
+    from qst_mav.control.reference import RefSample
+
+log = logging.getLogger("qst_mav.daemon")
 
 FLUSH_PERIOD_NS = NS
 PROGRESS_PERIOD_NS = NS // 10
@@ -158,3 +166,34 @@ class Housekeeping:
 
 def finite_or_none(x: float | None) -> float | None:
     return x if x is not None and math.isfinite(x) else None
+
+
+def true_error_deg(truth: VehicleTruth | None, ref: RefSample | None) -> float | None:
+    """The vehicle's true attitude (its latest SIM_STATE) against the last cycle's reference
+    (``None`` without either, or if the truth is not a rotation)."""
+    if truth is None or ref is None or not all(math.isfinite(v) for v in truth.q):
+        return None
+    if sum(v * v for v in truth.q) < 0.25:
+        return None
+    return math.degrees(angle_between(normalize(truth.q), ref.q_d))
+
+
+def log_loop_stats(c: Counters, cpu0: os.times_result, wall_s: float) -> None:
+    """The loop's cycles, CPU use since ``cpu0`` and deadline misses, in one log line."""
+    cpu1 = os.times()
+    user = cpu1.user - cpu0.user
+    system = cpu1.system - cpu0.system
+    cpu_fraction = (user + system) / wall_s if wall_s > 0 else 0.0
+    log.info(
+        "loop: %d cycles in %.2f s, cpu %.1f %% of one core (user %.2f s, system %.2f s)"
+        "; %d samples superseded before they were answered; deadline misses: %d slow "
+        "cycles, %d superseded samples that waited longer",
+        c.cycles,
+        wall_s,
+        100.0 * cpu_fraction,
+        user,
+        system,
+        c.superseded,
+        c.slow_cycles,
+        c.deadline_misses - c.slow_cycles,
+    )
