@@ -405,3 +405,27 @@ def test_sim_state_becomes_the_vehicles_truth_and_only_from_the_vehicle():
         (t,) = [e for e in evs if isinstance(e, VehicleTruth)]
         assert t.q == pytest.approx(q, rel=1e-6) and t.omega_rad_s == (0.5, -0.25, 2.0)
         link.close()
+
+
+def test_mavsdk_backend_reads_sim_state_too():
+    pytest.importorskip("mavsdk")
+    from qst_mav.link import VehicleTruth
+    from qst_mav.link.mavsdk_link import MavsdkLink
+
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    with FakeVehicle() as v:
+        v.peer = ("127.0.0.1", port)  # MAVSDK listens (udpin://): the vehicle sends there
+        link = MavsdkLink(f"udpin://127.0.0.1:{port}")
+        try:
+            link.wait_vehicle(10.0)
+            q = (0.8, -0.2, 0.4, 0.4)
+            v.send(v.out.sim_state_encode(*q, 0, 0, 0, 0, 0, 0, 0.1, 0.2, -0.3, *[0] * 9))
+            evs = _collect(link, lambda o: any(isinstance(e, VehicleTruth) for e in o), 5.0)
+        finally:
+            link.close()
+    (t,) = [e for e in evs if isinstance(e, VehicleTruth)]
+    assert t.q == pytest.approx(q, rel=1e-6)
+    assert t.omega_rad_s == pytest.approx((0.1, 0.2, -0.3), rel=1e-6)

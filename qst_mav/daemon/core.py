@@ -96,7 +96,7 @@ class Daemon:
         self.cfg = cfg
         self.link = link
         self.pipeline = pipeline
-        self.opt = opt = options or DaemonOptions()
+        self.options = opt = options or DaemonOptions()
         self.clock_ns = clock_ns
         now = clock_ns()
         self.armed = False
@@ -109,7 +109,7 @@ class Daemon:
         self.vclock = VehicleClock()
         self.next_timesync_ns = now
         self.counters = Counters()
-        self.house = Housekeeping(link, opt.log_dir, opt.progress, now)
+        self.housekeeping = Housekeeping(link, opt.log_dir, opt.progress, now)
         self._wire_supervision(cfg, now)
         period_ns = int(NS / cfg.link.attitude_rate_hz)
         deadline_s = cfg.failsafe.deadline_s
@@ -117,7 +117,7 @@ class Daemon:
             link,
             pipeline,
             self.counters,
-            self.house.cycle_log,
+            self.housekeeping.cycle_log,
             int(deadline_s * NS) if deadline_s is not None else period_ns,
             int(NS / cfg.link.debug_rate_hz) if cfg.link.debug_rate_hz > 0 else 0,
             clock_ns,
@@ -127,7 +127,7 @@ class Daemon:
         self.stale = StaleMonitor(
             int(cfg.stale_timeout_s() * NS), adaptive=cfg.failsafe.stale_timeout_s is None
         )
-        give_up = self.opt.give_up_s
+        give_up = self.options.give_up_s
         self.failsafe = StaleFailsafe(
             self.stale,
             self.pipeline,
@@ -272,7 +272,7 @@ class Daemon:
     # ---- periodic ----
 
     def next_wakeup_ns(self) -> int:
-        h = self.house
+        h = self.housekeeping
         nxt = min(self.beacon.next_ns, self.next_timesync_ns, h.next_flush_ns)
         nxt = min(nxt, self.failsafe.next_due_ns(self.armed))
         if self.times.end_ns is not None:
@@ -294,10 +294,10 @@ class Daemon:
         if now_ns >= self.next_timesync_ns:
             self.next_timesync_ns = now_ns + TIMESYNC_PERIOD_NS
             self.link.send_timesync(now_ns)
-        self.house.tick(now_ns, times.flown_s())
+        self.housekeeping.tick(now_ns, times.flown_s())
 
     def flush(self) -> None:
-        self.house.flush()
+        self.housekeeping.flush()
 
     # ---- lifecycle ----
 
@@ -320,7 +320,7 @@ class Daemon:
             self.armed_since_ns = self.clock_ns()
         for w in self.link.request_streams(cfg.attitude_rate_hz, cfg.imu_rate_hz):
             log.warning("%s", w)
-        if self.opt.arm:
+        if self.options.arm:
             if self.link.arm(3.0):
                 self.set_armed(True, "--arm accepted")
             else:
@@ -338,7 +338,7 @@ class Daemon:
         gc.collect()
         gc.freeze()
         try:
-            if self.opt.handshake:
+            if self.options.handshake:
                 self.handshake()
             self._loop(t_start)
         finally:
@@ -350,7 +350,7 @@ class Daemon:
         cpu0, wall0 = os.times(), self.clock_ns()
         link = self.link
         clock = self.clock_ns
-        timeout_s = self.opt.wall_timeout_s
+        timeout_s = self.options.wall_timeout_s
         wall_end = t_start + int(timeout_s * NS) if timeout_s is not None else 1 << 62
         self.failsafe.start(wall0)
         while not self.stop_requested:
@@ -378,7 +378,7 @@ class Daemon:
                     log.info("zero command sent (t=%.3f s)", stamp / 1e6)
         finally:
             self.answerer.cycle_log = None
-            self.house.close_log()
+            self.housekeeping.close_log()
             st = self.link.stats()
             if st.rejected_unsigned:
                 log.warning(

@@ -48,6 +48,7 @@ from qst_mav.link import (
     LinkError,
     LinkStats,
     VehicleHeartbeat,
+    VehicleTruth,
 )
 from qst_mav.quat import Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
@@ -169,6 +170,16 @@ class MavsdkLink:
         except (KeyError, ValueError, TypeError, IndexError):
             return
 
+    def _on_sim_state(self, m: Any, _ud: Any) -> None:
+        # (parsed on MAVSDK's thread: the JSON costs the daemon's loop nothing)
+        try:
+            f = json.loads(m.fields_json)
+            q = (float(f["q1"]), float(f["q2"]), float(f["q3"]), float(f["q4"]))
+            w = (float(f["xgyro"]), float(f["ygyro"]), float(f["zgyro"]))
+        except (KeyError, ValueError, TypeError):
+            return
+        self._push(VehicleTruth(q, w))
+
     # ---- handshake ----
 
     def wait_vehicle(self, timeout_s: float) -> VehicleHeartbeat:
@@ -214,6 +225,7 @@ class MavsdkLink:
         t.subscribe_attitude_quaternion(self._on_quaternion)
         t.subscribe_imu(self._on_imu)
         self.direct.subscribe_message("SET_ATTITUDE_TARGET", self._on_attitude_target)
+        self.direct.subscribe_message("SIM_STATE", self._on_sim_state)  # a simulator's truth
         return VehicleHeartbeat(sid, self.target_component, 0, 0, armed)
 
     def request_streams(self, attitude_rate_hz: float, imu_rate_hz: float) -> list[str]:
