@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from qst_mav import cliargs, quat
+from qst_mav.errors import QstMavError
 
 if TYPE_CHECKING:
     from qst_mav.config import Config, DisturbanceConfig
@@ -215,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
 
 
-class DemoError(RuntimeError):
+class DemoError(QstMavError, RuntimeError):
     pass
 
 
@@ -225,7 +226,7 @@ def _run(args: argparse.Namespace, console: Any) -> int:
     if args.config:
         cfg_path = cliargs.config_file(args.config)
     else:
-        from qst_mav.experiments.configfile import shipped_config
+        from qst_mav.configfile import shipped_config
 
         cfg_path = shipped_config("quanser_3dof")
     cfg = config.load(cfg_path)
@@ -332,7 +333,7 @@ def _fly(
     """The SITL and the daemon (the same builder as ``qst-mav run``); the daemon's summary."""
     from qst_mav.daemon import DaemonOptions, SignalStop, build_daemon, setup_logging
     from qst_mav.link import LinkError
-    from sitl.harness import SitlError, SitlProcess
+    from qst_mav.sitl.process import SitlError, SitlProcess
 
     bar = _ProgressBar(console, duration)
     options = DaemonOptions(

@@ -12,7 +12,7 @@ permutation.
 
 Single quaternions are tuples of floats: at 1 kHz the controller calls these a few times per
 cycle, and tuple arithmetic is several times faster than 4-element numpy arrays (see
-``benchmarks/bench_quat.py`` and BENCHMARKS.md). Batched numpy versions carry a ``_batch``
+``qst-mav bench quat`` and BENCHMARKS.md). Batched numpy versions carry a ``_batch``
 suffix and take arrays of shape (N, 4) / (N, 3).
 """
 
@@ -23,15 +23,13 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-Quat = tuple[float, float, float, float]
-Vec3 = tuple[float, float, float]
-Mat3 = tuple[Vec3, Vec3, Vec3]
-FloatArray = npt.NDArray[np.float64]
+from qst_mav.errors import QstMavError
+from qst_mav.types import FloatArray, Mat3, Quat, Vec3
 
 IDENTITY: Quat = (1.0, 0.0, 0.0, 0.0)
 
 
-class QuaternionError(ValueError):
+class QuaternionError(QstMavError, ValueError):
     """A quaternion that cannot be used: zero, NaN or infinite."""
 
 

@@ -5,7 +5,8 @@ pseudo-terminal relay.
         conn = mavutil.mavlink_connection(bridge.connection_string)   # "/dev/pts/N,115200"
         # or: qst-mav run --connect bridge.connection_string ...
 
-It starts ``python -m qst_mav.bridge.relay`` (two pty pairs joined at ``baud / 10`` bytes/s, with
+It starts ``python -m qst_mav.testing.paced_relay`` (two pty pairs joined at ``baud / 10``
+bytes/s, with
 optional bit-flip noise) and ``python -m qst_mav bridge --rig sim`` on the relay's A side; the
 companion opens :attr:`SimBridgePty.device` (the B side). Both children's stdout is read in
 threads; on exit the bridge gets SIGTERM first (motors safe), then the relay, and their final
@@ -26,18 +27,19 @@ from types import TracebackType
 from typing import IO, Any
 
 from qst_mav import cliargs
+from qst_mav.errors import QstMavError
 
-REPO_ROOT = Path(__file__).resolve().parent.parent.parent
 
-
-class BridgeHarnessError(RuntimeError):
+class BridgeHarnessError(QstMavError, RuntimeError):
     """The relay or the bridge failed to start or died."""
 
 
 class _Child:
     """A subprocess whose first stdout line is awaited and whose later lines are kept."""
 
-    def __init__(self, name: str, argv: Sequence[str], cwd: Path, env: dict[str, str] | None):
+    def __init__(
+        self, name: str, argv: Sequence[str], cwd: Path | None, env: dict[str, str] | None
+    ):
         self.name = name
         self.argv = list(argv)
         self.cwd = cwd
@@ -161,7 +163,7 @@ class SimBridgePty:
         self.seed = seed
         self.bridge_args = cliargs.absolute_paths(bridge_args)
         self.timeout_s = timeout_s
-        self.cwd = Path(cwd) if cwd is not None else REPO_ROOT
+        self.cwd = Path(cwd) if cwd is not None else None  # None: the caller's folder
         self.env = env
         self.python = python
         self.device = ""  # the companion's end
@@ -188,7 +190,7 @@ class SimBridgePty:
             [
                 self.python,
                 "-m",
-                "qst_mav.bridge.relay",
+                "qst_mav.testing.paced_relay",
                 "--baud",
                 str(self.baud),
                 "--noise",
