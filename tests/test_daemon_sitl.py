@@ -451,6 +451,10 @@ def test_bad_arguments_exit_two(tmp_path, capsys):
     assert main(["run", "--config", str(BASE), "--duration", "-1"]) == 2
     assert "--duration must be positive" in capsys.readouterr().err
     assert main(["run", "--config", str(BASE), "--rt-priority", "0"]) == 2
+    assert main(["run", "--config", str(BASE), "--timeout", "0"]) == 2
+    assert "--timeout must be positive" in capsys.readouterr().err
+    assert main(["run", "--config", str(BASE), "--give-up", "-1"]) == 2
+    assert "--give-up must be seconds > 0, or 0 for never" in capsys.readouterr().err
     assert main(["run", "--config", str(tmp_path / "missing.toml")]) == 2
     assert "cannot read" in capsys.readouterr().err
 

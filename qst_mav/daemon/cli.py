@@ -6,11 +6,18 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from qst_mav.daemon.lifetime import DEFAULT_GIVE_UP_S, EXIT_ERROR, exit_status, lost_message
+from qst_mav.daemon.lifetime import (
+    DEFAULT_GIVE_UP_S,
+    EXIT_ERROR,
+    EXIT_VEHICLE_LOST,
+    exit_status,
+    lost_message,
+)
 from qst_mav.daemon.process import set_realtime, setup_logging
 from qst_mav.daemon.wiring import run_daemon
 from qst_mav.link import LinkError
@@ -20,6 +27,12 @@ if TYPE_CHECKING:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.epilog = (
+        "exit status: 0 the run ended as asked (signal, --duration, --vehicle-time, --timeout); "
+        "1 an error (no vehicle, the link, a file); 2 a bad argument or configuration; "
+        f"{EXIT_VEHICLE_LOST} the vehicle was lost (no valid attitude for --give-up S, or "
+        "still silent when --duration or --timeout ended the run)"
+    )
     p.add_argument(
         "--config", required=True, metavar="CONFIG", help="shipped name (quanser_3dof) or TOML file"
     )
@@ -118,8 +131,10 @@ def check_args(args: argparse.Namespace, cfg: Config) -> str:
         cliargs.positive(args.vehicle_time, "--vehicle-time")
     if args.timeout is not None:
         cliargs.positive(args.timeout, "--timeout")
-    if args.give_up != 0:
-        cliargs.positive(args.give_up, "--give-up")
+    if args.give_up != 0 and not (math.isfinite(args.give_up) and args.give_up > 0):
+        raise cliargs.UsageError(
+            f"--give-up must be seconds > 0, or 0 for never; got {args.give_up}"
+        )
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         raise cliargs.UsageError(f"--rt-priority must be 1..99, got {args.rt_priority}")
     if args.signing_key:
