@@ -747,3 +747,22 @@ def test_the_override_lapses_on_vehicle_time_not_on_a_pause_of_ours():
     assert d.override.active
     _feed(d, clock, 4, round(t + 0.004 * (n - 2), 6))
     assert not d.override.active and d.pipeline.last.ref.q_d == quat.IDENTITY
+
+
+@given(
+    st.tuples(*[st.floats(-1.0, 1.0) for _ in range(4)]).filter(lambda q: quat.norm(q) > 0.5),
+    st.floats(1e-4, math.pi),
+)
+def test_true_error_is_the_rotation_angle_even_from_float32_truth(q_d, angle):
+    import struct
+
+    from qst_mav.control.reference import RefSample
+    from qst_mav.daemon.housekeeping import true_error_deg
+    from qst_mav.link import VehicleTruth
+
+    q_d = quat.normalize(q_d)
+    q = quat.mul(q_d, quat.from_rotvec((angle, 0.0, 0.0)))  # angle off the reference
+    as_f32 = struct.unpack("4f", struct.pack("4f", *q))  # as SIM_STATE carries it
+    ref = RefSample(q_d, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    got = true_error_deg(VehicleTruth(as_f32, (0.0, 0.0, 0.0)), ref)
+    assert got == pytest.approx(math.degrees(angle), abs=1e-4)

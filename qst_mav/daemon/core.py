@@ -59,6 +59,7 @@ from qst_mav.samples import AttitudeSample, GyroSample
 
 if TYPE_CHECKING:
     from qst_mav.config import Config
+    from qst_mav.control.reference import RefSample
 
 log = logging.getLogger("qst_mav.daemon")
 
@@ -104,6 +105,7 @@ class Daemon:
         self.stop_requested = False
         self.end_reason: str | None = None
         self.truth: VehicleTruth | None = None  # the vehicle's latest ground truth, if any
+        self.truth_ref: RefSample | None = None  # the reference of the cycle it came after
         self.lost_at_end_s: float | None = None  # silence at shutdown beyond the coast time
         self.times = RunTimes(opt.duration_s, opt.vehicle_time_s, cfg.failsafe.max_time_jump_s)
         self.vclock = VehicleClock()
@@ -206,7 +208,9 @@ class Daemon:
                 self.counters.reject("attitude-target")
         elif cls is VehicleTruth:
             assert isinstance(ev, VehicleTruth)
-            self.truth = ev  # kept as it came: the error is computed once, at the end
+            # Kept as it came with the reference of the cycle it follows (the SITL sends it
+            # after the step's attitude sample): the error is computed once, at the end.
+            self.truth, self.truth_ref = ev, self.answerer.last_ref
 
     def _cycle(self, sample: AttitudeSample) -> CycleResult:
         """The pipeline's cycle (armed) or estimator update (disarmed), run again after a
@@ -402,9 +406,7 @@ class Daemon:
             "latency_us_p99": hist.percentile(99.0),
             "deadline_misses": c.deadline_misses,
             "final_error_est_deg": finite_or_none(self.answerer.final_error_est_deg),
-            "final_error_true_deg": finite_or_none(
-                true_error_deg(self.truth, self.answerer.last_ref)
-            ),
+            "final_error_true_deg": finite_or_none(true_error_deg(self.truth, self.truth_ref)),
             "duration_s": round(self.times.received_s(), 6),
             "vehicle_time_s": round(self.times.vehicle_time_s, 6),
             "end_reason": self.end_reason,

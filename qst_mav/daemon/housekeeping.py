@@ -15,7 +15,7 @@ from typing import IO, TYPE_CHECKING, Any
 from qst_mav.cycles_csv import CSV_COLUMNS, ROW_FORMAT
 from qst_mav.daemon.timebase import NS
 from qst_mav.link import Link, VehicleTruth
-from qst_mav.quat import angle_between, normalize
+from qst_mav.quat import conj, mul, normalize
 
 if TYPE_CHECKING:
     from qst_mav.control.reference import RefSample
@@ -175,7 +175,10 @@ def true_error_deg(truth: VehicleTruth | None, ref: RefSample | None) -> float |
         return None
     if sum(v * v for v in truth.q) < 0.25:
         return None
-    return math.degrees(angle_between(normalize(truth.q), ref.q_d))
+    # 2 atan2(|vector|, |scalar|) of the relative rotation, not acos of a dot product: the
+    # truth comes as float32, and acos near 1 would turn its 6e-8 rounding into 0.04 deg
+    e = mul(conj(ref.q_d), normalize(truth.q))
+    return math.degrees(2.0 * math.atan2(math.hypot(e[1], e[2], e[3]), abs(e[0])))
 
 
 def log_loop_stats(c: Counters, cpu0: os.times_result, wall_s: float) -> None:
