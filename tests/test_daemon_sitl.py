@@ -110,6 +110,37 @@ def test_lockstep_stabilises_from_the_papers_attitude_and_is_deterministic(tmp_p
     assert s["rejected_samples"] == 0
 
 
+def _sitl_sends_sim_state() -> bool:
+    """The vehicle core that streams SIM_STATE (issue 16, another branch) is in this tree."""
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec("qst_mav.vehicle.protocol") is not None
+    except ModuleNotFoundError:
+        return False
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.skipif(not _sitl_sends_sim_state(), reason="this SITL does not stream SIM_STATE")
+def test_summary_reports_the_true_error_from_the_sitls_sim_state(tmp_path):
+    truth_log = tmp_path / "truth.csv"
+    args = ("--lockstep", "--armed", "--initial-attitude", PAPER_Q0, "--log", str(truth_log))
+    with _sitl(*args) as sitl:
+        s = _daemon(_lockstep(tmp_path), sitl.connection_string, 3.0, tmp_path)
+    t_end = _rows(tmp_path)[-1]["t_s"]
+    with open(truth_log, newline="") as f:
+        truth = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    # the oracle: the SITL's own log (double precision), over the last SIM_STATE period
+    near_end = [
+        math.degrees(2.0 * math.atan2(math.hypot(r["q_x"], r["q_y"], r["q_z"]), abs(r["q_w"])))
+        for r in truth
+        if t_end - 0.025 <= r["t_s"] <= t_end
+    ]
+    assert near_end and s["final_error_true_deg"] is not None
+    assert min(near_end) - 1e-4 <= s["final_error_true_deg"] <= max(near_end) + 1e-4
+    assert s["final_error_est_deg"] is not None  # both: the estimate's and the truth's
+
+
 @pytest.mark.timeout(60)
 def test_realtime_smoke(tmp_path):
     with _sitl("--initial-attitude", PAPER_Q0) as sitl:
