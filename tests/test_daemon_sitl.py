@@ -394,8 +394,11 @@ def test_run_duration_ends_non_zero_when_the_vehicle_stops_and_does_not_return(t
     assert summary["end_reason"] == "duration"
     assert summary["vehicle_lost_s"] == pytest.approx(4.0, abs=0.5)
     assert "vehicle lost: duration over with the vehicle silent for" in err
-    assert "telemetry stale: no valid attitude for 2.0 s" in out
-    assert "telemetry stale: no valid attitude for 4.0 s" in out
+    # a warning every 2 s of the silence, saying for how long
+    lines = [ln for ln in out.splitlines() if "telemetry stale: no valid attitude" in ln]
+    said = [ln.split("for ")[1].split(" s")[0] for ln in lines]
+    want = [f"{2.0 * k:.1f}" for k in range(1, int(summary["vehicle_lost_s"] / 2.0) + 1)]
+    assert said == want and want[0] == "2.0"
 
 
 @pytest.mark.timeout(60)

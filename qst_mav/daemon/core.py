@@ -223,7 +223,8 @@ class Daemon:
 
     def on_attitude(self, rx_ns: int, sample: AttitudeSample) -> None:
         """One control cycle (armed) or one estimator update (disarmed)."""
-        self.override.on_sample(sample.t_s)
+        if self.override.active:  # (the check inline: most cycles have no override)
+            self.override.on_sample(sample.t_s)
         res = self._cycle(sample)
         why = res.rejected
         if why is not None:
