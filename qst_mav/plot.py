@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from qst_mav import cliargs, quat
-from qst_mav.daemon import CSV_COLUMNS
+from qst_mav.cycles_csv import CSV_COLUMNS
 from qst_mav.errors import LinkError, QstMavError
 
 if TYPE_CHECKING:
