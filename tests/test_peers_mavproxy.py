@@ -1,0 +1,232 @@
+"""MAVProxy 1.8 (a test dependency) as a real peer (issue 16): between the bundled SITL and
+``qst-mav run`` in a closed loop over UDP on 127.0.0.1, and as the ground station whose
+parameter fetch must finish and whose ``param set`` must change the running plant.
+
+MAVProxy runs headless: ``--daemon`` where nothing is typed into it, or reading commands from a
+pipe on stdin (its interactive shell reads plain lines; end of input stops it). Its state (logs,
+``mav.parm``) goes to ``--state-basedir`` and everything it keeps in ``$HOME`` (``.mavproxy``,
+``.tilecache``) to a HOME in tmp_path, so it writes nothing into the checkout or the user's home.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from qst_mav import quat
+from sitl.harness import MavClient, SitlProcess
+
+pytestmark = pytest.mark.slow
+
+PAPER_Q0 = "0.96,0.2,0.2,-0.1"
+PARAMS = {"COM_OF_LOSS_T", "QST_DIST_X", "QST_DIST_Y", "QST_DIST_Z", "QST_ATT_NOISE"}
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class MavProxy:
+    """``python -m MAVProxy.mavproxy`` in ``home`` with stdout collected line by line; with
+    ``shell=True`` its command line is fed through stdin (:meth:`command`)."""
+
+    def __init__(
+        self, home: Path, master: str, outs: Sequence[str] = (), *, shell: bool = False
+    ) -> None:
+        self.home = home
+        self.state = home / "state"
+        args = ["--master", master, "--state-basedir", str(self.state)]
+        for o in outs:
+            args += ["--out", o]
+        self.argv = [sys.executable, "-m", "MAVProxy.mavproxy", *args]
+        if not shell:
+            self.argv.append("--daemon")
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.seen: list[str] = []
+        self.proc: subprocess.Popen[str] | None = None
+
+    def __enter__(self) -> MavProxy:
+        env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
+        env["HOME"] = str(self.home)  # ~/.mavproxy, ~/.tilecache, ~/.mavinit.scr
+        self.proc = subprocess.Popen(
+            self.argv,
+            cwd=self.home,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        out = self.proc.stdout
+        assert out is not None
+        threading.Thread(target=lambda: [self.lines.put(ln) for ln in out], daemon=True).start()
+        return self
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        assert self.proc is not None and self.proc.stdin is not None
+        # the shell stops at the end of its input, --daemon on SIGTERM (it ignores the other)
+        self.proc.stdin.close()
+        if "--daemon" in self.argv:
+            self.proc.terminate()
+        try:
+            self.proc.wait(10.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5.0)
+        self._drain(0.0)
+        if e is not None:
+            e.add_note("MAVProxy said:\n" + "".join(self.seen[-60:]))
+
+    def _drain(self, timeout_s: float) -> str | None:
+        try:
+            ln = self.lines.get(timeout=timeout_s) if timeout_s > 0 else self.lines.get_nowait()
+        except queue.Empty:
+            return None
+        self.seen.append(ln)
+        return ln
+
+    def wait_for(self, text: str, timeout_s: float) -> str:
+        """The first line (from now on) containing text."""
+        end = time.monotonic() + timeout_s
+        while (left := end - time.monotonic()) > 0:
+            ln = self._drain(min(left, 0.5))
+            if ln is not None and text in ln:
+                return ln
+            assert self.proc is not None
+            if self.proc.poll() is not None and self.lines.empty():
+                break
+        raise AssertionError(f"MAVProxy printed no {text!r} in {timeout_s} s")
+
+    def command(self, line: str) -> None:
+        assert self.proc is not None and self.proc.stdin is not None
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
+
+def _truth_error_deg(gt_csv: Path, t0_s: float, t1_s: float) -> tuple[float, int]:
+    """The worst true attitude error (deg, from level) in the SITL's ground-truth log between
+    vehicle times t0_s and t1_s, and the number of rows it covers."""
+    with open(gt_csv, encoding="ascii") as f:
+        head = f.readline().strip().split(",")
+    d = np.loadtxt(gt_csv, delimiter=",", skiprows=1, ndmin=2)
+    col = {name: d[:, i] for i, name in enumerate(head)}
+    keep = (col["t_s"] >= t0_s) & (col["t_s"] <= t1_s)
+    w = np.abs(col["q_w"][keep])
+    err = np.degrees(2.0 * np.arccos(np.clip(w, 0.0, 1.0)))
+    return float(err.max()), int(keep.sum())
+
+
+def _sim_state_error_deg(tlog: Path) -> list[float]:
+    """The true error of every SIM_STATE in MAVProxy's telemetry log (none if the vehicle
+    sends no SIM_STATE)."""
+    log = mavutil.mavlink_connection(str(tlog))
+    out = []
+    while (m := log.recv_match(type="SIM_STATE")) is not None:
+        q = quat.normalize((m.q1, m.q2, m.q3, m.q4))
+        out.append(math.degrees(quat.angle_between(q, quat.IDENTITY)))
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_the_daemon_flies_the_sitl_through_mavproxy(tmp_path):
+    """SITL -> MAVProxy (udpout master, udpin out) -> ``qst-mav run``: MAVProxy forwards the
+    daemon's heartbeats, interval requests, ARM and every SET_ACTUATOR_CONTROL_TARGET, and the
+    vehicle converges from the paper's 34.7 deg."""
+    duration_s = 8.0
+    gt = tmp_path / "gt.csv"
+    mp_out = free_udp_port()
+    sitl_args = ["--config", "quanser_3dof", "--initial-attitude", PAPER_Q0, "--log", str(gt)]
+    with (
+        SitlProcess(sitl_args, timeout_s=20) as sitl,
+        MavProxy(tmp_path, f"udpout:{sitl.host}:{sitl.port}", [f"udpin:127.0.0.1:{mp_out}"]) as mp,
+    ):
+        mp.wait_for("Detected vehicle 1:1", 20.0)
+        summary_path = tmp_path / "summary.json"
+        argv = f"--connect udpout:127.0.0.1:{mp_out} --arm --duration {duration_s}".split()
+        argv += ["--summary", str(summary_path), "--log", str(tmp_path / "daemon")]
+        run = subprocess.run(
+            [sys.executable, "-m", "qst_mav", "run", "--config", "quanser_3dof", *argv],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert run.returncode == 0, run.stdout + run.stderr
+        mp.wait_for("ARMED", 5.0)  # MAVProxy saw the vehicle's heartbeat say so
+    s = json.loads(summary_path.read_text())
+    # the vehicle's 250 Hz stream got through MAVProxy and each sample was answered
+    assert s["cycles"] >= 0.8 * 250 * duration_s, s
+    assert s["rejected_samples"] == 0
+    assert s["final_error_est_deg"] < 1.0, s
+    # the truth: converged and held over the last 2 s of the flight
+    # (the SITL ran before and after the daemon: its vehicle time from the daemon's log)
+    cycles = np.loadtxt(tmp_path / "daemon" / "cycles.csv", delimiter=",", skiprows=1, ndmin=2)
+    t_end = float(cycles[-1, 0])
+    assert t_end - float(cycles[0, 0]) == pytest.approx(s["vehicle_time_s"], abs=0.01)
+    worst, rows = _truth_error_deg(gt, t_end - 2.0, t_end)
+    assert rows > 1000 and worst < 1.0, (worst, rows)
+    assert worst > 0.0  # the rig's noise and quantization: a real plant, not a stub
+    truth = _sim_state_error_deg(mp.state / "mav.tlog")
+    if truth:  # a vehicle that reports SIM_STATE: it agrees with the log
+        assert truth[0] > 30.0 and min(truth[-50:]) < 1.0
+
+
+def _param_lines(parm: Path) -> dict[str, float]:
+    out = {}
+    for ln in parm.read_text().splitlines():
+        name, value = ln.split()[:2]
+        out[name] = float(value)
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_mavproxy_fetches_the_parameters_and_param_set_changes_the_plant(tmp_path):
+    """MAVProxy as a user's ground station: its parameter fetch completes (it tries MAVLink
+    FTP first and falls back to PARAM_REQUEST_LIST), ``param set`` of a disturbance torque
+    spins up the free body seen by another peer behind MAVProxy, and an out-of-range value is
+    reported as not taken."""
+    mp_out = free_udp_port()
+    sitl_args = ["--config", "free_body", "--initial-euler-deg", "0,0,0"]
+    with (
+        SitlProcess(sitl_args, timeout_s=20) as sitl,
+        MavProxy(
+            tmp_path, f"udpout:{sitl.host}:{sitl.port}", [f"udpin:127.0.0.1:{mp_out}"], shell=True
+        ) as mp,
+    ):
+        mp.wait_for("Received 5 parameters", 40.0)
+        mp.wait_for("Saved 5 parameters", 5.0)
+        got = _param_lines(mp.state / "mav.parm")
+        assert set(got) == PARAMS
+        assert got["QST_DIST_Y"] == 0.0 and got["COM_OF_LOSS_T"] > 0.0
+        with MavClient(("127.0.0.1", mp_out)) as c:
+            c.heartbeat()  # MAVProxy's udpin output sends to whoever spoke last
+            rest = c.wait_type("ATTITUDE_QUATERNION", 10.0)
+            assert abs(rest.pitchspeed) < 0.05
+            mp.command("param set QST_DIST_Y 0.5")
+            spun = c.wait_for(
+                lambda m: m.get_type() == "ATTITUDE_QUATERNION" and m.pitchspeed > 1.0, 10.0
+            )
+            assert abs(spun.rollspeed) < 0.2 * spun.pitchspeed
+        mp.command("param fetch QST_DIST_Y")
+        assert "0.5000000" in mp.wait_for("QST_DIST_Y =", 10.0)
+        mp.command("param set COM_OF_LOSS_T -1")  # out of range: answered unchanged
+        ln = mp.wait_for("Failed to set COM_OF_LOSS_T", 20.0)
+        assert f"{got['COM_OF_LOSS_T']:.3g}" in ln or str(got["COM_OF_LOSS_T"]) in ln, ln
