@@ -1,14 +1,8 @@
 """Shipped configurations by name (issue 16): the resolver, ``qst-mav config list|copy``, the
-harnesses' relative paths, and a wheel installed outside the checkout run from a temporary
-folder."""
+harnesses' relative paths. A wheel installed outside the checkout: tests/test_wheel.py."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-import sysconfig
-import zipfile
 from pathlib import Path
 
 import pytest
@@ -99,78 +93,3 @@ def test_sitl_process_reads_the_callers_relative_config(tmp_path, monkeypatch):
     with SitlProcess(["--config", "mine.toml", "--duration", "0.2", "--log", "gt.csv"]) as s:
         assert s.wait(20.0) == 0
     assert (tmp_path / "gt.csv").stat().st_size > 0
-
-
-# ---- a wheel outside the checkout ------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def wheel_venv(tmp_path_factory):
-    """A fresh venv with the checkout's wheel installed (no deps: those come from this
-    interpreter's site-packages through a .pth file, which does not load the editable
-    install's finder)."""
-    root = tmp_path_factory.mktemp("wheel")
-    build = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(REPO), "-w", str(root)],
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    assert build.returncode == 0, build.stderr
-    (whl,) = root.glob("qst_mav-*.whl")
-    assert "qst_mav/data/quanser_3dof.toml" in zipfile.ZipFile(whl).namelist()
-    venv = root / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
-    py = venv / "bin" / "python"
-    inst = [str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(whl)]
-    done = subprocess.run(inst, capture_output=True, text=True, timeout=240)
-    assert done.returncode == 0, done.stderr
-    site = subprocess.run(
-        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout.strip()
-    Path(site, "zz_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    return venv
-
-
-def _run(venv: Path, cwd: Path, *args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-    return subprocess.run(
-        [str(venv / "bin" / "qst-mav"), *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-
-
-@pytest.mark.slow
-def test_the_installed_wheel_works_from_any_folder(wheel_venv, tmp_path):
-    py = wheel_venv / "bin" / "python"
-    where = subprocess.run(
-        [str(py), "-c", "import qst_mav, sitl; print(qst_mav.__file__, sitl.__file__)"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
-    assert str(REPO) not in where and str(wheel_venv) in where  # not the checkout
-    r = _run(wheel_venv, tmp_path, "gains", "quanser_3dof")
-    assert r.returncode == 0, r.stderr
-    assert "quanser_3dof.toml" in r.stdout
-    r = _run(wheel_venv, tmp_path, "config", "list")
-    assert r.returncode == 0 and "quanser_3dof_tuned " in r.stdout, r.stderr
-    r = _run(wheel_venv, tmp_path, "bench", "plant", "--steps", "200", "--repeat", "1",
-             "--lockstep-s", "0.3")  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    assert "lockstep UDP" in r.stdout
-    r = _run(wheel_venv, tmp_path, "bench", "estimator", "--duration", "2", "--json")
-    assert r.returncode == 0, r.stderr
-    # no PX4 ports on a shared machine: someone's ground station may listen there
-    r = _run(wheel_venv, tmp_path, "sitl", "--config", "quanser_3dof", "--duration", "1",
-             "--listen", "127.0.0.1:0", "--no-px4-ports")  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    assert "summary: t=1.000s" in r.stdout
