@@ -14,7 +14,6 @@ import json
 import math
 import os
 import queue
-import socket
 import subprocess
 import sys
 import threading
@@ -26,6 +25,7 @@ from types import TracebackType
 import numpy as np
 import pytest
 from pymavlink import mavutil
+from test_peers_ports import free_udp_port, truth_error_deg
 
 from qst_mav import quat
 from sitl.harness import MavClient, SitlProcess
@@ -34,12 +34,6 @@ pytestmark = pytest.mark.slow
 
 PAPER_Q0 = "0.96,0.2,0.2,-0.1"
 PARAMS = {"COM_OF_LOSS_T", "QST_DIST_X", "QST_DIST_Y", "QST_DIST_Z", "QST_ATT_NOISE"}
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class MavProxy:
@@ -121,19 +115,6 @@ class MavProxy:
         self.proc.stdin.flush()
 
 
-def _truth_error_deg(gt_csv: Path, t0_s: float, t1_s: float) -> tuple[float, int]:
-    """The worst true attitude error (deg, from level) in the SITL's ground-truth log between
-    vehicle times t0_s and t1_s, and the number of rows it covers."""
-    with open(gt_csv, encoding="ascii") as f:
-        head = f.readline().strip().split(",")
-    d = np.loadtxt(gt_csv, delimiter=",", skiprows=1, ndmin=2)
-    col = {name: d[:, i] for i, name in enumerate(head)}
-    keep = (col["t_s"] >= t0_s) & (col["t_s"] <= t1_s)
-    w = np.abs(col["q_w"][keep])
-    err = np.degrees(2.0 * np.arccos(np.clip(w, 0.0, 1.0)))
-    return float(err.max()), int(keep.sum())
-
-
 def _sim_state_error_deg(tlog: Path) -> list[float]:
     """The true error of every SIM_STATE in MAVProxy's telemetry log (none if the vehicle
     sends no SIM_STATE)."""
@@ -181,9 +162,8 @@ def test_the_daemon_flies_the_sitl_through_mavproxy(tmp_path):
     cycles = np.loadtxt(tmp_path / "daemon" / "cycles.csv", delimiter=",", skiprows=1, ndmin=2)
     t_end = float(cycles[-1, 0])
     assert t_end - float(cycles[0, 0]) == pytest.approx(s["vehicle_time_s"], abs=0.01)
-    worst, rows = _truth_error_deg(gt, t_end - 2.0, t_end)
-    assert rows > 1000 and worst < 1.0, (worst, rows)
-    assert worst > 0.0  # the rig's noise and quantization: a real plant, not a stub
+    err = truth_error_deg(gt, t_end - 2.0, t_end)
+    assert err.size > 1000 and 0.0 < err.max() < 1.0, err.max()  # 0: a stub, not the rig
     truth = _sim_state_error_deg(mp.state / "mav.tlog")
     if truth:  # a vehicle that reports SIM_STATE: it agrees with the log
         assert truth[0] > 30.0 and min(truth[-50:]) < 1.0

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import socket
 import threading
 from typing import Any
 
@@ -15,17 +14,12 @@ import pytest
 from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.plugins.action import Action
 from mavsdk.plugins.telemetry import Telemetry
+from test_peers_ports import free_udp_port
 
 from qst_mav import quat
 from sitl.harness import SitlProcess
 
 pytestmark = pytest.mark.slow
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Latest:

@@ -3,30 +3,26 @@ declared dependencies from the package registry into a fresh venv (no site-packa
 one), run from a temporary folder: ``qst-mav demo``, ``gains``, ``config list``, ``bench``,
 and ``qst-mav sitl`` heard by a ground station on UDP 14550 as PX4 SITL is.
 
-Port 14550 is the machine's, not the test's: runs of this test on one machine take turns
-through a file lock, and the test skips (saying so) only if something else holds the port.
+Port 14550 is the machine's, not the test's: runs on one machine take turns through a file
+lock, and the test skips (saying so) only if another program holds the port
+(tests/test_peers_ports.py, ``exclusive_udp_port``).
 """
 
 from __future__ import annotations
 
-import contextlib
-import errno
-import fcntl
 import json
 import os
-import socket
 import subprocess
 import sys
-import tempfile
 import time
 import zipfile
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from pymavlink import mavutil
+from test_peers_ports import exclusive_udp_port
 
 REPO = Path(__file__).resolve().parent.parent
 GCS_PORT = 14550  # PX4 SITL's (and ours) ground-station destination
@@ -128,40 +124,13 @@ def test_the_installed_demo_flies_and_converges(wheel_venv, tmp_path):
     assert 0.0 < np.degrees(2.0 * np.arccos(np.clip(w, 0.0, 1.0))).max() < 1.0
 
 
-@contextlib.contextmanager
-def _gcs_port() -> Iterator[None]:
-    """Hold 14550 for this test: other runs of it wait on the lock (up to 120 s); skip only if
-    a socket outside this test is bound there."""
-    lock = Path(tempfile.gettempdir()) / f"qst-mav-udp-{GCS_PORT}.lock"
-    with open(lock, "a") as f:
-        end = time.monotonic() + 120.0
-        while True:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() > end:
-                    pytest.skip(f"{lock} held by another run for 120 s")
-                time.sleep(0.5)
-        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # no SO_REUSEADDR: exclusive
-        try:
-            probe.bind(("127.0.0.1", GCS_PORT))
-        except OSError as exc:
-            if exc.errno != errno.EADDRINUSE:
-                raise
-            pytest.skip(f"UDP 127.0.0.1:{GCS_PORT} is in use by another program on this machine")
-        finally:
-            probe.close()
-        yield
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_the_installed_sitl_is_heard_on_14550_like_px4s(wheel_venv, tmp_path):
     """A ground station listening on 14550, sending nothing, hears the vehicle: HEARTBEAT and
     ATTITUDE_QUATERNION from system 1 (``--listen`` on a free port: only 14550 is tested)."""
     argv = ["sitl", "--config", "quanser_3dof", "--listen", "127.0.0.1:0", "--duration", "20"]
-    with _gcs_port():
+    with exclusive_udp_port(GCS_PORT):
         gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{GCS_PORT}")
         sitl = subprocess.Popen(
             [str(wheel_venv / "bin" / "qst-mav"), *argv],
