@@ -28,7 +28,8 @@ from pymavlink import mavutil
 from test_peers_ports import free_udp_port, truth_error_deg
 
 from qst_mav import quat
-from sitl.harness import MavClient, SitlProcess
+from qst_mav.sitl.process import SitlProcess
+from qst_mav.testing.mavclient import MavClient
 
 pytestmark = pytest.mark.slow
 

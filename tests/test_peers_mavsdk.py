@@ -17,7 +17,7 @@ from mavsdk.plugins.telemetry import Telemetry
 from test_peers_ports import free_udp_port
 
 from qst_mav import quat
-from sitl.harness import SitlProcess
+from qst_mav.sitl.process import SitlProcess
 
 pytestmark = pytest.mark.slow
 

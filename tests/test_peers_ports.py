@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl.harness import SitlProcess
+from qst_mav.sitl.process import SitlProcess
 
 pytestmark = pytest.mark.slow
 

@@ -11,7 +11,7 @@ from qst_mav import cliargs, config
 from qst_mav.cli import main
 from qst_mav.cliargs import UsageError
 from qst_mav.config import ConfigError
-from qst_mav.experiments.configfile import shipped_config
+from qst_mav.configfile import shipped_config
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -86,7 +86,7 @@ def test_absolute_paths_rewrites_only_relative_path_options(tmp_path, monkeypatc
 
 
 def test_sitl_process_reads_the_callers_relative_config(tmp_path, monkeypatch):
-    from sitl.harness import SitlProcess
+    from qst_mav.sitl.process import SitlProcess
 
     (tmp_path / "mine.toml").write_bytes(config.resolve_path("free_body").read_bytes())
     monkeypatch.chdir(tmp_path)

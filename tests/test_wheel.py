@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -32,8 +33,9 @@ GCS_PORT = 14550  # PX4 SITL's (and ours) ground-station destination
 def wheel_venv(tmp_path_factory) -> Path:
     """A fresh venv with the checkout's wheel and its dependencies (about 30 s here)."""
     root = tmp_path_factory.mktemp("wheel")
+    src = _tracked_copy(root / "src")
     build = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(REPO), "-w", str(root)],
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(src), "-w", str(root)],
         capture_output=True,
         text=True,
         timeout=240,
@@ -41,13 +43,28 @@ def wheel_venv(tmp_path_factory) -> Path:
     assert build.returncode == 0, build.stderr
     (whl,) = root.glob("qst_mav-*.whl")
     names = zipfile.ZipFile(whl).namelist()
-    assert "qst_mav/data/quanser_3dof.toml" in names and "sitl/harness.py" in names
+    assert "qst_mav/data/quanser_3dof.toml" in names and "qst_mav/sitl/process.py" in names
+    assert not [n for n in names if n.startswith("sitl/")]  # no top-level 'sitl' package
     venv = root / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     inst = [str(venv / "bin" / "python"), "-m", "pip", "install", "-q", str(whl)]
     done = subprocess.run(inst, capture_output=True, text=True, timeout=400, env=_env())
     assert done.returncode == 0, done.stdout + done.stderr
     return venv
+
+
+def _tracked_copy(dest: Path) -> Path:
+    """The checkout's tracked files (symlinks kept) copied to dest: setuptools' build/ in the
+    checkout would keep modules that have since moved, and they would ship in the wheel."""
+    listed = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True)
+    for rel in filter(None, listed.stdout.decode().split("\0")):
+        to = dest / rel
+        to.parent.mkdir(parents=True, exist_ok=True)
+        if (REPO / rel).is_symlink():
+            to.symlink_to(os.readlink(REPO / rel))
+        elif (REPO / rel).exists():  # deleted but not yet committed: not part of the tree
+            shutil.copy2(REPO / rel, to)
+    return dest
 
 
 def _env() -> dict[str, str]:
@@ -71,12 +88,14 @@ def _run(venv: Path, cwd: Path, *args: str, timeout: float = 120.0) -> subproces
 @pytest.mark.timeout(600)  # the module's venv is built inside the first test's time
 def test_the_wheel_is_not_the_checkout(wheel_venv, tmp_path):
     py = wheel_venv / "bin" / "python"
-    code = "import qst_mav, sitl, pymavlink, mavsdk; print(qst_mav.__file__, sitl.__file__)"
+    code = "import qst_mav.sitl as s, pymavlink, mavsdk; print(s.__file__)"
     where = subprocess.run(
         [str(py), "-c", code], cwd=tmp_path, env=_env(), capture_output=True, text=True
     )
     assert where.returncode == 0, where.stderr
     assert str(REPO) not in where.stdout and str(wheel_venv) in where.stdout
+    top = subprocess.run([str(py), "-c", "import sitl"], cwd=tmp_path, capture_output=True)
+    assert top.returncode != 0, "the wheel must not install a top-level 'sitl' package"
     sys_site = subprocess.run(
         [str(py), "-c", "import sys; print(sys.flags.no_site, sys.path)"],
         env=_env(),
