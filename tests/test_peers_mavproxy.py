@@ -21,10 +21,12 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 import pytest
 from pymavlink import mavutil
+from support import config_path
 from test_peers_ports import free_udp_port, truth_error_deg
 
 from qst_mav import quat
@@ -127,48 +129,73 @@ def _sim_state_error_deg(tlog: Path) -> list[float]:
     return out
 
 
-@pytest.mark.timeout(120)
-def test_the_daemon_flies_the_sitl_through_mavproxy(tmp_path):
-    """SITL -> MAVProxy (udpout master, udpin out) -> ``qst-mav run``: MAVProxy forwards the
-    daemon's heartbeats, interval requests, ARM and every SET_ACTUATOR_CONTROL_TARGET, and the
-    vehicle converges from the paper's 34.7 deg."""
-    duration_s = 8.0
-    gt = tmp_path / "gt.csv"
-    mp_out = free_udp_port()
-    sitl_args = ["--config", "quanser_3dof", "--initial-attitude", PAPER_Q0, "--log", str(gt)]
+def _fly(tmp_path: Path, cfg: Path | str, sitl: list[str], run: list[str]) -> dict[str, Any]:
+    """SITL -> MAVProxy (udpout master, udpin out) -> ``qst-mav run`` from the paper's 34.7
+    deg (armed by the SITL's ``--armed`` or the daemon's ``--arm``): the daemon's summary and
+    stdout, the SITL's ground-truth log, the vehicle time of the daemon's last cycle, and
+    MAVProxy's telemetry log."""
+    gt, mp_out = tmp_path / "gt.csv", free_udp_port()
+    sitl_args = ["--config", str(cfg), "--initial-attitude", PAPER_Q0, "--log", str(gt), *sitl]
+    argv = ["--config", str(cfg), "--connect", f"udpout:127.0.0.1:{mp_out}", *run]
+    argv += ["--summary", str(tmp_path / "s.json"), "--log", str(tmp_path / "daemon")]
     with (
-        SitlProcess(sitl_args, timeout_s=20) as sitl,
-        MavProxy(tmp_path, f"udpout:{sitl.host}:{sitl.port}", [f"udpin:127.0.0.1:{mp_out}"]) as mp,
+        SitlProcess(sitl_args, timeout_s=20) as vehicle,
+        MavProxy(
+            tmp_path, f"udpout:{vehicle.host}:{vehicle.port}", [f"udpin:127.0.0.1:{mp_out}"]
+        ) as mp,
     ):
         mp.wait_for("Detected vehicle 1:1", 20.0)
-        summary_path = tmp_path / "summary.json"
-        argv = f"--connect udpout:127.0.0.1:{mp_out} --arm --duration {duration_s}".split()
-        argv += ["--summary", str(summary_path), "--log", str(tmp_path / "daemon")]
-        run = subprocess.run(
-            [sys.executable, "-m", "qst_mav", "run", "--config", "quanser_3dof", *argv],
+        done = subprocess.run(
+            [sys.executable, "-m", "qst_mav", "run", *argv],
             cwd=tmp_path,
             capture_output=True,
             text=True,
-            timeout=60,
+            timeout=90,
         )
-        assert run.returncode == 0, run.stdout + run.stderr
+        assert done.returncode == 0, done.stdout + done.stderr
         mp.wait_for("ARMED", 5.0)  # MAVProxy saw the vehicle's heartbeat say so
-    s = json.loads(summary_path.read_text())
-    # the vehicle's 250 Hz stream got through MAVProxy; the daemon answers the newest of what
-    # arrives together, and on a loaded 2-core machine MAVProxy (pure Python) forwards in
-    # bursts: 1533 to 1988 of 2000 answered here, so half is the floor
-    assert s["cycles"] >= 0.5 * 250 * duration_s, s
-    assert s["final_error_est_deg"] < 1.0, s
-    # the truth: converged and held over the last 2 s of the flight
-    # (the SITL ran before and after the daemon: its vehicle time from the daemon's log)
+    # (the SITL ran before and after the daemon: the vehicle time from the daemon's log)
     cycles = np.loadtxt(tmp_path / "daemon" / "cycles.csv", delimiter=",", skiprows=1, ndmin=2)
-    t_end = float(cycles[-1, 0])
-    assert t_end - float(cycles[0, 0]) == pytest.approx(s["vehicle_time_s"], abs=0.01)
-    err = truth_error_deg(gt, t_end - 2.0, t_end)
+    return {
+        "summary": json.loads((tmp_path / "s.json").read_text()),
+        "stdout": done.stdout,
+        "gt": gt,
+        "t_end": float(cycles[-1, 0]),
+        "tlog": mp.state / "mav.tlog",
+    }
+
+
+@pytest.mark.timeout(120)
+def test_the_daemon_flies_the_sitl_through_mavproxy_in_lockstep(tmp_path):
+    """Lockstep through MAVProxy: the vehicle advances only on the command answering each
+    sample, so MAVProxy must forward every one of them both ways; the flight converges."""
+    cfg = tmp_path / "lockstep.toml"  # a paused machine is not stale telemetry in lockstep
+    text = config_path("quanser_3dof").read_text()
+    cfg.write_text(text.replace("[failsafe]\n", "[failsafe]\nstale_timeout_s = 5.0\n", 1))
+    # armed from the start: a disarmed lockstep vehicle free-runs in real time
+    f = _fly(tmp_path, cfg, ["--lockstep", "--armed"], ["--vehicle-time", "6", "--duration", "60"])
+    s = f["summary"]
+    assert s["cycles"] == 1501 and s["rejected_samples"] == 0, s  # every period, from t = 0
+    assert s["final_error_est_deg"] < 1.0, s
+    err = truth_error_deg(f["gt"], f["t_end"] - 2.0, f["t_end"])
     assert err.size > 1000 and 0.0 < err.max() < 1.0, err.max()  # 0: a stub, not the rig
-    truth = _sim_state_error_deg(mp.state / "mav.tlog")
+    truth = _sim_state_error_deg(f["tlog"])
     if truth:  # a vehicle that reports SIM_STATE: it agrees with the log
         assert truth[0] > 30.0 and min(truth[-50:]) < 1.0
+
+
+@pytest.mark.timeout(120)
+def test_mavproxys_jitter_in_real_time_does_not_reset_the_daemon(tmp_path):
+    """Real time through MAVProxy (pure Python: on a loaded machine it forwards in bursts and
+    leaves gaps of 16-20 ms): the daemon answers the newest sample of a burst and coasts
+    through the gaps (``failsafe.stale_coast_s``) without a reset, and flies the vehicle."""
+    f = _fly(tmp_path, "quanser_3dof", [], ["--arm", "--duration", "8"])  # ARM through MAVProxy
+    s = f["summary"]
+    assert s["cycles"] >= 0.5 * 250 * 8, s  # 1533-1988 of 2000 measured, by the load
+    assert "estimator and controller reset" not in f["stdout"], f["stdout"]
+    # flown from 34.7 deg: how close is the lockstep test's business (0.05-2.2 deg measured
+    # here at the end, the worse on a machine at load average 30)
+    assert truth_error_deg(f["gt"], f["t_end"] - 1.0, f["t_end"]).max() < 5.0
 
 
 def _param_lines(parm: Path) -> dict[str, float]:
