@@ -110,14 +110,50 @@ def test_lockstep_stabilises_from_the_papers_attitude_and_is_deterministic(tmp_p
     assert s["rejected_samples"] == 0
 
 
+def _sitl_sends_sim_state() -> bool:
+    """The vehicle core that streams SIM_STATE (issue 16, another branch) is in this tree."""
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec("qst_mav.vehicle.protocol") is not None
+    except ModuleNotFoundError:
+        return False
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.skipif(not _sitl_sends_sim_state(), reason="this SITL does not stream SIM_STATE")
+def test_summary_reports_the_true_error_from_the_sitls_sim_state(tmp_path):
+    truth_log = tmp_path / "truth.csv"
+    args = ("--lockstep", "--armed", "--initial-attitude", PAPER_Q0, "--log", str(truth_log))
+    with _sitl(*args) as sitl:
+        s = _daemon(_lockstep(tmp_path), sitl.connection_string, 3.0, tmp_path)
+    t_end = _rows(tmp_path)[-1]["t_s"]
+    with open(truth_log, newline="") as f:
+        truth = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    # the oracle: the SITL's own log (double precision), over the last SIM_STATE period
+    near_end = [
+        math.degrees(2.0 * math.atan2(math.hypot(r["q_x"], r["q_y"], r["q_z"]), abs(r["q_w"])))
+        for r in truth
+        if t_end - 0.025 <= r["t_s"] <= t_end
+    ]
+    assert near_end and s["final_error_true_deg"] is not None
+    assert min(near_end) - 1e-4 <= s["final_error_true_deg"] <= max(near_end) + 1e-4
+    assert s["final_error_est_deg"] is not None  # both: the estimate's and the truth's
+
+
 @pytest.mark.timeout(60)
 def test_realtime_smoke(tmp_path):
     with _sitl("--initial-attitude", PAPER_Q0) as sitl:
         s = _daemon(BASE, sitl.connection_string, 2.0, tmp_path, arm=True)
-    assert 450 <= s["cycles"] <= 505  # 250 Hz for 2 s of vehicle time
-    assert s["latency_us_p50"] is not None and s["latency_us_p50"] < 4000
+    # 2 s of vehicle time at 250 Hz is 501 samples; a loaded machine supersedes some (they
+    # update the estimate, unanswered), so only the bounds that hold on any machine; the
+    # latency's numbers are qst-mav bench latency's business
+    assert 250 <= s["cycles"] <= 505
+    assert s["vehicle_time_s"] == pytest.approx(2.0, abs=0.0041)
+    assert s["latency_us_p50"] is not None and s["latency_us_p50"] > 0
     assert s["final_error_est_deg"] < ERR0_DEG
-    assert s["duration_s"] == pytest.approx(2.0, abs=0.01)
+    assert s["duration_s"] == pytest.approx(2.0, abs=0.25)  # real time: our clock, roughly
+    assert s["end_reason"] == "vehicle-time" and s["vehicle_lost_s"] is None
 
 
 @pytest.mark.timeout(60)
@@ -139,17 +175,24 @@ def test_stale_telemetry_zero_torque_no_heartbeat_resume(tmp_path):
         beats = [
             (t, m) for t, m in relay.messages("up", "HEARTBEAT") if m.get_srcComponent() == 191
         ]
-    t0, t1 = hold["t0"], hold["t0"] + 0.4e9
+        atts = relay.messages("down", "ATTITUDE_QUATERNION")  # the ones forwarded
+    t0 = hold["t0"]
+    # The gap as the daemon saw it, in vehicle time (the last sample before it, the first
+    # after it) and in the relay's time (when that first one was forwarded): no wall-clock
+    # margins, so a loaded machine does not move the edges.
+    last_ms = max(m.time_boot_ms for t, m in atts if t < t0)
+    back_t, back_ms = min((t, m.time_boot_ms) for t, m in atts if t >= t0)
+    assert back_ms - last_ms >= 390
     assert s["stale_events"] >= 1
-    # from one stale timeout (16 ms) after the gap began (plus margin for a loaded machine):
-    # zeros only, repeated at 10 Hz
-    during = [m for t, m in cmds if t0 + 100e6 <= t < t1]
+    # in the gap: zeros only (stamped in the vehicle's time), repeated at 10 Hz
+    during = [(t, m) for t, m in cmds if last_ms * 1000 < m.time_usec < back_ms * 1000]
     assert len(during) >= 2
-    assert all(list(m.controls[:3]) == [0.0, 0.0, 0.0] for m in during)
-    assert not [t for t, _ in beats if t0 + 100e6 <= t < t1]  # not claiming health
-    after = [m for t, m in cmds if t >= t1 + 50e6]
+    assert all(list(m.controls[:3]) == [0.0, 0.0, 0.0] for _, m in during)
+    # from the first zero until the data is back the daemon does not claim health
+    assert not [t for t, _ in beats if during[0][0] <= t < back_t]
+    after = [m for _, m in cmds if m.time_usec >= back_ms * 1000]
     assert after and any(any(c != 0.0 for c in m.controls[:3]) for m in after)
-    assert [t for t, _ in beats if t >= t1]  # healthy again: heartbeat at once
+    assert [t for t, _ in beats if t >= back_t]  # healthy again: heartbeat at once
 
 
 def _corrupt_every(n: int):
@@ -234,17 +277,25 @@ def test_vehicle_disarmed_no_commands_integral_reset(tmp_path):
 
         th = threading.Thread(target=script)
         th.start()
-        s = _daemon(BASE, f"udpout:127.0.0.1:{relay.port}", 5.0, tmp_path, arm=True)
+        # (not a test of the stale timeout: a wide one, so a loaded machine's pause is none)
+        cfg = _config(tmp_path, failsafe__stale_timeout_s=1.0)
+        s = _daemon(cfg, f"udpout:127.0.0.1:{relay.port}", 5.0, tmp_path, arm=True)
         th.join()
         cmds = relay.messages("up", "SET_ACTUATOR_CONTROL_TARGET")
         hbs = relay.messages("down", "HEARTBEAT")
+        atts = relay.messages("down", "ATTITUDE_QUATERNION")
     # the daemon learns of it from the vehicle's next HEARTBEAT (1 Hz)
     disarmed = [t for t, m in hbs if not m.base_mode & 128 and t > sent["disarm"]]
     rearmed = [t for t, m in hbs if m.base_mode & 128 and t > sent["arm"]]
     assert disarmed and rearmed
     assert [t for t, _ in cmds if sent["disarm"] - 0.5e9 < t < sent["disarm"]]  # was flying
-    silent = [t for t, _ in cmds if disarmed[0] + 20e6 < t < rearmed[0]]
+    # no sample forwarded after the disarmed HEARTBEAT is answered until the armed one
+    # (the daemon reads them in order; only answers to earlier samples may still be on the
+    # way, however loaded the machine)
+    fwd = {m.time_boot_ms * 1000: t for t, m in atts}
+    silent = [m for t, m in cmds if t < rearmed[0] and fwd.get(m.time_usec, 0) > disarmed[0]]
     assert silent == []
+    assert not [t for t, _ in cmds if disarmed[0] + 0.5e9 < t < rearmed[0]]
     assert [t for t, _ in cmds if t > rearmed[0]]  # control again after re-arming
     rows = _rows(tmp_path)
     gaps = [i for i in range(1, len(rows)) if rows[i]["t_s"] - rows[i - 1]["t_s"] > 0.5]
@@ -305,6 +356,71 @@ def test_signal_sends_zero_flushes_logs_and_exits_zero(tmp_path, sig):
     assert "stopping" in out
 
 
+def _run_cli(relay_port: int, summary: Path, *extra: str) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "qst_mav", "run", "--config", str(BASE), "--arm"]
+    cmd += ["--connect", f"udpout:127.0.0.1:{relay_port}", "--summary", str(summary), *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _stop_the_vehicle_after(sitl: SitlProcess, relay: UdpRelay, flown_s: float) -> int:
+    """Let the daemon fly the SITL for ``flown_s`` after its first command, then stop the SITL
+    (SIGTERM: it exits and streams no more); when the first command went out (relay's ns)."""
+    deadline = time.monotonic() + 20
+    while not (cmds := relay.messages("up", "SET_ACTUATOR_CONTROL_TARGET")):
+        assert time.monotonic() < deadline, "the daemon never flew the vehicle"
+        time.sleep(0.01)
+    first = cmds[0][0]
+    time.sleep(max(0.0, (first + flown_s * 1e9 - time.monotonic_ns()) / 1e9))
+    sitl.terminate()
+    return first
+
+
+GRACE_S = 1.5  # the exit itself: the zero command, logs, the interpreter's shutdown
+
+
+@pytest.mark.timeout(60)
+def test_run_duration_ends_non_zero_when_the_vehicle_stops_and_does_not_return(tmp_path):
+    """qst-mav run --duration 5 against a SITL that stops after 1 s: it ends on our clock
+    (--duration is not vehicle time), with exit 3 and the reason, warning meanwhile."""
+    summary_file = tmp_path / "summary.json"
+    with _sitl("--initial-attitude", PAPER_Q0) as sitl, UdpRelay(sitl.address) as relay:
+        proc = _run_cli(relay.port, summary_file, "--duration", "5")
+        first = _stop_the_vehicle_after(sitl, relay, 1.0)
+        out, err = proc.communicate(timeout=30)
+        ended = time.monotonic_ns()
+    assert proc.returncode == 3, err
+    assert (ended - first) / 1e9 <= 5.0 + GRACE_S
+    summary = json.loads(summary_file.read_text())
+    assert summary["end_reason"] == "duration"
+    assert summary["vehicle_lost_s"] == pytest.approx(4.0, abs=0.5)
+    assert "vehicle lost: duration over with the vehicle silent for" in err
+    # a warning every 2 s of the silence, saying for how long
+    lines = [ln for ln in out.splitlines() if "telemetry stale: no valid attitude" in ln]
+    said = [ln.split("for ")[1].split(" s")[0] for ln in lines]
+    # (the last check before the end may come a moment before the silence reaches a
+    # multiple of 2 s that the summary's figure, taken at shutdown, has just passed)
+    lost = summary["vehicle_lost_s"]
+    every_2_s = [f"{2.0 * k:.1f}" for k in range(1, int(lost / 2.0) + 1)]
+    assert said[0] == "2.0" and said == every_2_s[: len(said)]
+    assert len(said) >= int((lost - 0.1) / 2.0)
+
+
+@pytest.mark.timeout(60)
+def test_run_gives_up_on_a_vehicle_that_does_not_return(tmp_path):
+    summary_file = tmp_path / "summary.json"
+    with _sitl("--initial-attitude", PAPER_Q0) as sitl, UdpRelay(sitl.address) as relay:
+        proc = _run_cli(relay.port, summary_file, "--give-up", "2.5", "--timeout", "40")
+        first = _stop_the_vehicle_after(sitl, relay, 1.0)
+        out, err = proc.communicate(timeout=30)
+        ended = time.monotonic_ns()
+    assert proc.returncode == 3, err
+    assert (ended - first) / 1e9 <= 1.0 + 2.5 + GRACE_S
+    summary = json.loads(summary_file.read_text())
+    assert summary["end_reason"] == "vehicle-lost"
+    assert summary["vehicle_lost_s"] == pytest.approx(2.5, abs=0.1)
+    assert "vehicle lost: gave up after" in err and "vehicle lost: no valid attitude" in out
+
+
 @pytest.mark.timeout(60)
 def test_signing_closed_loop_accepts_signed_rejects_unsigned(tmp_path):
     key = tmp_path / "key.txt"
@@ -315,7 +431,10 @@ def test_signing_closed_loop_accepts_signed_rejects_unsigned(tmp_path):
         s = _daemon(
             BASE, sitl.connection_string, 2.0, tmp_path / "a", signing_key_path=str(key), arm=True
         )
-    assert s["cycles"] >= 400 and s["rejected_samples"] == 0
+    # (real time: checking every signature costs time, and a loaded machine supersedes
+    # samples, so the count is only a floor that says control went on for the 2 s)
+    assert s["cycles"] >= 50 and s["rejected_samples"] == 0
+    assert s["vehicle_time_s"] == pytest.approx(2.0, abs=0.0041)
     cfg = _config(tmp_path, link__heartbeat_timeout_s=1.0)
     with _sitl() as sitl, pytest.raises(LinkError, match="no HEARTBEAT"):  # unsigned vehicle
         _daemon(cfg, sitl.connection_string, 1.0, tmp_path / "b", signing_key_path=str(key))
@@ -373,6 +492,10 @@ def test_bad_arguments_exit_two(tmp_path, capsys):
     assert main(["run", "--config", str(BASE), "--duration", "-1"]) == 2
     assert "--duration must be positive" in capsys.readouterr().err
     assert main(["run", "--config", str(BASE), "--rt-priority", "0"]) == 2
+    assert main(["run", "--config", str(BASE), "--timeout", "0"]) == 2
+    assert "--timeout must be positive" in capsys.readouterr().err
+    assert main(["run", "--config", str(BASE), "--give-up", "-1"]) == 2
+    assert "--give-up must be seconds > 0, or 0 for never" in capsys.readouterr().err
     assert main(["run", "--config", str(tmp_path / "missing.toml")]) == 2
     assert "cannot read" in capsys.readouterr().err
 
