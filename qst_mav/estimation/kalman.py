@@ -1,5 +1,11 @@
 """Body-rate estimation with a multiplicative (error-state) Kalman filter built on filterpy.
 
+This module is the estimator's face (:class:`RateEstimator`, :class:`RateEstimate`); its
+parts live beside it: the filter kernels (the covariance, its predict and gated updates) in
+:mod:`qst_mav.estimation.kernels`, the torque model in :mod:`qst_mav.estimation.torque_model`,
+the sample hygiene (ordering, gaps, NaN, outlier runs and their counters) in
+:mod:`qst_mav.estimation.hygiene`.
+
 Why this formulation
 --------------------
 Attitude lives on the unit quaternions, so the filter keeps a *nominal* attitude ``q_hat``
@@ -63,22 +69,44 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from qst_mav import quat
 from qst_mav.config import Config, actuator_torque_authority
+from qst_mav.estimation.hygiene import FRESH, GAP, SampleHygiene
+from qst_mav.estimation.kernels import (
+    DIM_X,
+    TH,
+    A,
+    B,
+    ErrorCovariance,
+    W,
+    gated_update,
+    gated_update_blocks,
+    inv3,
+    inv3_rows,
+    q_chain,
+)
+from qst_mav.estimation.torque_model import TorqueModel
 from qst_mav.quat import FloatArray, Quat, Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
 
-__all__ = ["MODES", "RateEstimate", "RateEstimator"]
+__all__ = [
+    "DIM_X",
+    "MODES",
+    "EstimatorSettings",
+    "RateEstimate",
+    "RateEstimator",
+    "gated_update",
+    "gated_update_blocks",
+    "inv3",
+    "inv3_rows",
+    "q_chain",
+]
 
 MODES = ("auto", "gyro", "attitude-only")
-
-# State layout (slices of x).
-TH, W, A, B = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
-DIM_X = 12
 
 # Accepted attitude samples after (re)initialisation before the estimate is called healthy: the
 # rate needs two, the angular acceleration three; two more for margin.
@@ -118,126 +146,87 @@ def _finite3(v: Vec3) -> bool:
     return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
-def _flat_index(rows: list[int], cols: list[int]) -> np.ndarray:
-    return np.array([r * DIM_X + c for r, c in zip(rows, cols, strict=True)], dtype=np.intp)
+def _positive(name: str, v: float) -> None:
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"estimator {name} must be a positive number, got {v!r}")
 
 
-# F entries rewritten every predict: the 3x3 rotation block.
-_F_ROT_IDX = _flat_index(
-    [i for i in range(3) for _ in range(3)], [j for _ in range(3) for j in range(3)]
-)
-# F entries that depend on dt alone (rewritten when dt changes): the dt and dt^2/2 diagonals.
-# (angle, rate) dt, (angle, accel) dt^2/2, (rate, accel) dt.
-_F_DT_IDX = _flat_index([0, 1, 2, 0, 1, 2, 3, 4, 5], [3, 4, 5, 6, 7, 8, 6, 7, 8])
-# The rate-rate block, written only while the torque model is on (the gyroscopic term).
-_F_WW_IDX = _flat_index(
-    [3 + i for i in range(3) for _ in range(3)], [3 + j for _ in range(3) for j in range(3)]
-)
-# The rotation block and the rate-rate block's off-diagonal entries, written together.
-_F_ROT_WW_IDX = np.concatenate(
-    [_F_ROT_IDX, _flat_index([3, 3, 4, 4, 5, 5], [4, 5, 3, 5, 3, 4])]
-).astype(np.intp)
-# Q entries: the (angle, rate, acceleration) chain of each axis, then the bias diagonal.
-_Q_CHAIN = [(i, j) for i in range(3) for j in range(3)]
-_Q_IDX = _flat_index(
-    [3 * i + a for i, _ in _Q_CHAIN for a in range(3)] + [9, 10, 11],
-    [3 * j + a for _, j in _Q_CHAIN for a in range(3)] + [9, 10, 11],
-)
+@dataclass(frozen=True, slots=True)
+class EstimatorSettings:
+    """The filter's noise model, gate and start-up uncertainty (SI); checked when made."""
+
+    mode: str
+    attitude_noise_rad: float
+    gyro_noise_rad_s: float
+    gyro_bias_random_walk: float
+    angular_jerk_psd: float
+    disturbance_jerk_psd: float
+    gate_sigma: float
+    initial_rate_std_rad_s: float
+    initial_accel_std_rad_s2: float
+    initial_bias_std_rad_s: float
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"estimator mode {self.mode!r} is not one of {', '.join(MODES)}")
+        for name in (
+            "attitude_noise_rad",
+            "gyro_noise_rad_s",
+            "angular_jerk_psd",
+            "gate_sigma",
+            "initial_rate_std_rad_s",
+            "initial_accel_std_rad_s2",
+            "initial_bias_std_rad_s",
+        ):
+            _positive(name, getattr(self, name))
+        rw = self.gyro_bias_random_walk
+        if not (math.isfinite(rw) and rw >= 0.0):
+            raise ValueError(f"estimator gyro_bias_random_walk must be >= 0, got {rw!r}")
+        psd = self.disturbance_jerk_psd
+        if not (math.isfinite(psd) and psd > 0.0):
+            raise ValueError("estimator disturbance_jerk_psd must be a positive number")
 
 
-def q_chain(dt: float, psd: float) -> list[float]:
-    """Process noise of one axis' (angle, rate, acceleration) chain under white jerk.
-
-    Row-major 3x3, ``psd * [[dt^5/20, dt^4/8, dt^3/6], [dt^4/8, dt^3/3, dt^2/2],
-    [dt^3/6, dt^2/2, dt]]``: the same as ``filterpy.common.Q_continuous_white_noise(3, dt,
-    psd)`` (tested), without its 20 us per call.
-    """
-    d2 = dt * dt
-    d3 = d2 * dt
-    d4 = d3 * dt
-    return [
-        psd * d4 * dt / 20.0,
-        psd * d4 / 8.0,
-        psd * d3 / 6.0,
-        psd * d4 / 8.0,
-        psd * d3 / 3.0,
-        psd * d2 / 2.0,
-        psd * d3 / 6.0,
-        psd * d2 / 2.0,
-        psd * dt,
-    ]
+def _torque_model(
+    inertia_kg_m2: Vec3 | None, time_constant_s: float, limit_nm: Vec3 | None
+) -> TorqueModel:
+    if inertia_kg_m2 is not None and not all(math.isfinite(j) and j > 0 for j in inertia_kg_m2):
+        raise ValueError(f"estimator inertia_kg_m2 must be positive, got {inertia_kg_m2!r}")
+    if not (math.isfinite(time_constant_s) and time_constant_s >= 0.0):
+        raise ValueError("estimator actuator_time_constant_s must be >= 0")
+    return TorqueModel(inertia_kg_m2, time_constant_s, limit_nm)
 
 
-def inv3_rows(m: list[list[float]]) -> tuple[Vec3, Vec3, Vec3]:
-    """Inverse of a 3x3 matrix (rows of plain floats) by cofactors, as three row tuples.
-
-    The innovation covariance S of every update is inverted this way: about 2 us faster than
-    ``numpy.linalg.inv`` at this size. S is positive definite here (R > 0), so the
-    determinant is positive.
-    """
-    (a, b, c), (d, e, f), (g, h, i) = m
-    c00 = e * i - f * h
-    c10 = f * g - d * i
-    c20 = d * h - e * g
-    r = 1.0 / (a * c00 + b * c10 + c * c20)
-    return (
-        (c00 * r, (c * h - b * i) * r, (b * f - c * e) * r),
-        (c10 * r, (a * i - c * g) * r, (c * d - a * f) * r),
-        (c20 * r, (b * g - a * h) * r, (a * e - b * d) * r),
-    )
+def _hygiene(max_gap_s: float, outlier_reset_count: int) -> SampleHygiene:
+    _positive("max_gap_s", max_gap_s)
+    if outlier_reset_count < 1:
+        raise ValueError("estimator outlier_reset_count must be at least 1")
+    return SampleHygiene(max_gap_s, outlier_reset_count)
 
 
-def inv3(m: FloatArray) -> FloatArray:
-    """:func:`inv3_rows` as a 3x3 array."""
-    return np.array(inv3_rows(m.tolist()))
+def _read(part: str, name: str) -> Any:
+    """A read-only property showing ``self.<part>.<name>`` (the settings the constructor took,
+    kept readable under their constructor names)."""
+    return property(lambda self: getattr(getattr(self, part), name), doc=f"``{part}.{name}``")
 
 
-def gated_update(
-    P: FloatArray, z: Vec3, H: FloatArray, R: FloatArray, gate_sigma: float
-) -> tuple[list[float] | None, FloatArray, float]:
-    """The Kalman update of a zero-mean error state by a 3-vector innovation z, gated.
-
-    Returns ``(dx, P_new, d)``: the state correction, the posterior covariance and the
-    Mahalanobis distance ``d = sqrt(z^T S^-1 z)``; ``dx`` is None (and P returned as given)
-    when ``d > gate_sigma`` or is NaN. The same numbers as ``filterpy``'s
-    ``KalmanFilter.update`` and ``.mahalanobis`` with ``x = 0`` to rounding (tested; ``S^-1 z``,
-    d and ``dx = P H^T S^-1 z`` are summed in another order), with the short
-    form ``P - K H P`` symmetrized instead of Joseph's: filterpy's update spends about 7 us
-    more (copies, ``deepcopy(z)``, the Joseph products), a fifth of the whole update here.
-    """
-    PHT = P @ H.T
-    return gated_update_blocks(P, PHT, (H @ PHT + R).tolist(), z, gate_sigma)
+def _h_attitude(tau: float) -> FloatArray:
+    """H of an attitude sample tau older than the filter (constant acceleration back)."""
+    H = np.zeros((3, DIM_X))
+    H[:, TH] = np.eye(3)
+    H[:, W] = -tau * np.eye(3)
+    H[:, A] = 0.5 * tau * tau * np.eye(3)
+    return H
 
 
-def gated_update_blocks(
-    P: FloatArray, PHT: FloatArray, S: list[list[float]], z: Vec3, gate_sigma: float
-) -> tuple[list[float] | None, FloatArray, float]:
-    """:func:`gated_update` given ``P H^T`` and ``S = H P H^T + R`` (rows of floats): for
-    ``H = [I 0 0 0]`` and a diagonal R these are the slice ``P[:, :3]`` and ``P[:3, :3]``
-    with R's diagonal added (the same numbers as the products with the 0/1 entries of H, for
-    a finite P), two matrix products and a 3x3 sum fewer per attitude sample."""
-    si = inv3_rows(S)
-    # S^-1 z and d^2 = z^T S^-1 z on plain floats (a numpy call costs more than 3x3 here).
-    z0, z1, z2 = z
-    s0, s1, s2 = si
-    v0 = s0[0] * z0 + s0[1] * z1 + s0[2] * z2
-    v1 = s1[0] * z0 + s1[1] * z1 + s1[2] * z2
-    v2 = s2[0] * z0 + s2[1] * z1 + s2[2] * z2
-    d2 = z0 * v0 + z1 * v1 + z2 * v2
-    d = math.sqrt(d2) if d2 >= 0.0 else math.nan
-    if not d <= gate_sigma:  # also rejects NaN
-        return None, P, d
-    # One product gives the gain K = P H^T S^-1 and dx = K z = P H^T (S^-1 z) beside it.
-    KA = PHT @ np.array(((*s0, v0), (*s1, v1), (*s2, v2)))
-    M = P - KA[:, :3] @ PHT.T
-    Pn = M + M.T  # (M + M^T) / 2, halved in place
-    Pn *= 0.5
-    return KA[:, 3].tolist(), Pn, d
-
-
-# Q is rebuilt only when dt changes; sample intervals repeat (vehicle clocks tick in us or ms),
-# so a small cache keyed by dt hits almost always.
-_Q_CACHE_SIZE = 64
+def _h_gyro(tau: float) -> FloatArray:
+    """H of a gyro sample tau older than the filter: rate then, plus the bias."""
+    H = np.zeros((3, DIM_X))
+    H[:, W] = np.eye(3)
+    H[:, B] = np.eye(3)
+    if tau > 0.0:
+        H[:, A] = -tau * np.eye(3)
+    return H
 
 
 class RateEstimator:
@@ -248,6 +237,21 @@ class RateEstimator:
     normally ``sample.t_s``; the argument is used, so a caller may re-time a sample). No I/O,
     no clock: everything follows the sample times.
     """
+
+    attitude_noise_rad = _read("settings", "attitude_noise_rad")
+    gyro_noise_rad_s = _read("settings", "gyro_noise_rad_s")
+    gyro_bias_random_walk = _read("settings", "gyro_bias_random_walk")
+    angular_jerk_psd = _read("settings", "angular_jerk_psd")
+    disturbance_jerk_psd = _read("settings", "disturbance_jerk_psd")
+    gate_sigma = _read("settings", "gate_sigma")
+    initial_rate_std_rad_s = _read("settings", "initial_rate_std_rad_s")
+    initial_accel_std_rad_s2 = _read("settings", "initial_accel_std_rad_s2")
+    initial_bias_std_rad_s = _read("settings", "initial_bias_std_rad_s")
+    max_gap_s = _read("_hyg", "max_gap_s")
+    outlier_reset_count = _read("_hyg", "outlier_reset_count")
+    inertia_kg_m2 = _read("_torque", "inertia_kg_m2")
+    actuator_time_constant_s = _read("_torque", "time_constant_s")
+    torque_limit_nm = _read("_torque", "limit_nm")
 
     def __init__(
         self,
@@ -268,65 +272,27 @@ class RateEstimator:
         torque_limit_nm: Vec3 | None = None,
         disturbance_jerk_psd: float | None = None,
     ) -> None:
-        if mode not in MODES:
-            raise ValueError(f"estimator mode {mode!r} is not one of {', '.join(MODES)}")
-        for name, v in (
-            ("attitude_noise_rad", attitude_noise_rad),
-            ("gyro_noise_rad_s", gyro_noise_rad_s),
-            ("angular_jerk_psd", angular_jerk_psd),
-            ("gate_sigma", gate_sigma),
-            ("max_gap_s", max_gap_s),
-            ("initial_rate_std_rad_s", initial_rate_std_rad_s),
-            ("initial_accel_std_rad_s2", initial_accel_std_rad_s2),
-            ("initial_bias_std_rad_s", initial_bias_std_rad_s),
-        ):
-            if not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f"estimator {name} must be a positive number, got {v!r}")
-        if not (math.isfinite(gyro_bias_random_walk) and gyro_bias_random_walk >= 0.0):
-            raise ValueError(
-                f"estimator gyro_bias_random_walk must be >= 0, got {gyro_bias_random_walk!r}"
-            )
-        if outlier_reset_count < 1:
-            raise ValueError("estimator outlier_reset_count must be at least 1")
-        if inertia_kg_m2 is not None and not all(math.isfinite(j) and j > 0 for j in inertia_kg_m2):
-            raise ValueError(f"estimator inertia_kg_m2 must be positive, got {inertia_kg_m2!r}")
-        if not (math.isfinite(actuator_time_constant_s) and actuator_time_constant_s >= 0.0):
-            raise ValueError("estimator actuator_time_constant_s must be >= 0")
-        if disturbance_jerk_psd is not None and not (
-            math.isfinite(disturbance_jerk_psd) and disturbance_jerk_psd > 0.0
-        ):
-            raise ValueError("estimator disturbance_jerk_psd must be a positive number")
-        self.mode = mode
-        self.attitude_noise_rad = attitude_noise_rad
-        self.gyro_noise_rad_s = gyro_noise_rad_s
-        self.gyro_bias_random_walk = gyro_bias_random_walk
-        self.angular_jerk_psd = angular_jerk_psd
-        self.gate_sigma = gate_sigma
-        self.max_gap_s = max_gap_s
-        self.initial_rate_std_rad_s = initial_rate_std_rad_s
-        self.initial_accel_std_rad_s2 = initial_accel_std_rad_s2
-        self.initial_bias_std_rad_s = initial_bias_std_rad_s
-        self.outlier_reset_count = outlier_reset_count
-        self.inertia_kg_m2 = inertia_kg_m2
-        self.actuator_time_constant_s = actuator_time_constant_s
-        self.torque_limit_nm = torque_limit_nm
-        self.disturbance_jerk_psd = (
-            angular_jerk_psd if disturbance_jerk_psd is None else disturbance_jerk_psd
+        self.settings = EstimatorSettings(
+            mode=mode,
+            attitude_noise_rad=attitude_noise_rad,
+            gyro_noise_rad_s=gyro_noise_rad_s,
+            gyro_bias_random_walk=gyro_bias_random_walk,
+            angular_jerk_psd=angular_jerk_psd,
+            disturbance_jerk_psd=(
+                angular_jerk_psd if disturbance_jerk_psd is None else disturbance_jerk_psd
+            ),
+            gate_sigma=gate_sigma,
+            initial_rate_std_rad_s=initial_rate_std_rad_s,
+            initial_accel_std_rad_s2=initial_accel_std_rad_s2,
+            initial_bias_std_rad_s=initial_bias_std_rad_s,
         )
-
-        self._kf = KalmanFilter(dim_x=DIM_X, dim_z=3)
-        self.last_mahalanobis = math.nan  # of the last gated update, for diagnostics
-        self._q_cache: dict[tuple[float, bool, bool], FloatArray] = {}
-        self._zero_x = np.zeros((DIM_X, 1))
-        self._F = np.eye(DIM_X)
+        self._hyg = _hygiene(max_gap_s, outlier_reset_count)
+        self._torque = _torque_model(inertia_kg_m2, actuator_time_constant_s, torque_limit_nm)
+        self._cov = ErrorCovariance()
         self._r_att = attitude_noise_rad**2
         self._R_att = np.eye(3) * self._r_att
         self._R_gyro = np.eye(3) * gyro_noise_rad_s**2
-        self._H_att = np.zeros((3, DIM_X))
-        self._H_att[:, TH] = np.eye(3)
-        self._H_gyro = np.zeros((3, DIM_X))
-        self._H_gyro[:, W] = np.eye(3)
-        self._H_gyro[:, B] = np.eye(3)
+        self._H_gyro = _h_gyro(0.0)
         self.reset()
 
     @classmethod
@@ -369,39 +335,30 @@ class RateEstimator:
         self._w: Vec3 = _ZERO3
         self._a: Vec3 = _ZERO3
         self._n_att = 0
-        self._outlier_run = 0
+        self._hyg.outlier_run = 0
         self._t_att_ok = -math.inf
         self._estimate: RateEstimate | None = self._make_estimate()
 
     def reset(self) -> None:
         """Start again: no attitude, no rates, bias zero, counters zero, mode per config."""
-        self.rejected_duplicate = 0
-        self.rejected_backwards = 0
-        self.rejected_outlier = 0
-        self.resets = 0
+        self._hyg.reset()
         self._bias: Vec3 = _ZERO3
-        self._bias_var = self.initial_bias_std_rad_s**2
+        self._bias_var = self.settings.initial_bias_std_rad_s**2
         self._gyro_seen = False
-        self._t_gyro = -math.inf
-        self._t_att = -math.inf
         self._last_gyro: tuple[float, Vec3] | None = None
-        # The torque model: off until the first command_torque().
-        self._input_on = False
-        self._F_dt = math.nan  # the dt whose entries F holds
-        self._lag_dt = math.nan  # the dt of _lag_factors' last answer
-        self._lag_ef = (0.0, 0.0)
-        self._q_last: tuple[float, bool, bool, FloatArray] | None = None  # Q's last answer
-        self._F.flat[_F_WW_IDX] = np.eye(3).ravel()
-        self._tau_cmd: Vec3 = _ZERO3
-        self._tau_act: Vec3 = _ZERO3
+        self._torque.reset()  # off until the first command_torque()
+        self._cov.reset_transition()
         self._clear()
+
+    @property
+    def mode(self) -> str:
+        """The configured mode (:data:`MODES`)."""
+        return self.settings.mode
 
     @property
     def active_mode(self) -> str:
         """``"gyro"`` or ``"attitude-only"``: what the filter fuses now."""
-        if self.mode == "gyro" or (self.mode == "auto" and self._gyro_seen):
-            return "gyro"
-        return "attitude-only"
+        return "gyro" if self._gyro_active() else "attitude-only"
 
     @property
     def estimate(self) -> RateEstimate:
@@ -415,53 +372,68 @@ class RateEstimator:
     def initialized(self) -> bool:
         return self._initialized
 
+    @property
+    def last_mahalanobis(self) -> float:
+        """The Mahalanobis distance of the last gated update (diagnostics)."""
+        return self._cov.last_mahalanobis
+
+    @property
+    def rejected_duplicate(self) -> int:
+        return self._hyg.rejected_duplicate
+
+    @property
+    def rejected_backwards(self) -> int:
+        return self._hyg.rejected_backwards
+
+    @property
+    def rejected_outlier(self) -> int:
+        return self._hyg.rejected_outlier
+
+    @property
+    def resets(self) -> int:
+        return self._hyg.resets
+
     def covariance(self) -> FloatArray:
         """A copy of the error covariance, 12x12 in the order of the module docstring."""
-        return np.array(self._kf.P, dtype=np.float64)
+        return np.array(self._cov.P, dtype=np.float64)
 
     def _gyro_active(self) -> bool:
-        return self.active_mode == "gyro"
+        mode = self.settings.mode
+        return mode == "gyro" or (mode == "auto" and self._gyro_seen)
 
     def _init(self, q: Quat, t: float) -> None:
         """(Re)start the filter at an attitude measurement; the bias mean is kept."""
+        s = self.settings
         self._initialized = True
         self._t = t
         self._q = quat.normalize(q)
         self._w = _ZERO3
         self._a = _ZERO3
         self._n_att = 1
-        self._outlier_run = 0
+        self._hyg.outlier_run = 0
         self._t_att_ok = t
-        P = np.zeros((DIM_X, DIM_X))
-        for i in range(3):
-            P[i, i] = self.attitude_noise_rad**2
-            P[3 + i, 3 + i] = self.initial_rate_std_rad_s**2
-            P[6 + i, 6 + i] = self.initial_accel_std_rad_s2**2
-            P[9 + i, 9 + i] = max(self._bias_var, self.initial_bias_std_rad_s**2)
-        self._kf.P = P
-        self._kf.x = self._zero_x
+        self._cov.start(
+            (
+                s.attitude_noise_rad**2,
+                s.initial_rate_std_rad_s**2,
+                s.initial_accel_std_rad_s2**2,
+                max(self._bias_var, s.initial_bias_std_rad_s**2),
+            )
+        )
         # A gyro sample that came just before the first attitude is not wasted.
         if self._gyro_active() and self._last_gyro is not None:
             tg, g = self._last_gyro
-            if 0.0 <= t - tg <= self.max_gap_s:
+            if 0.0 <= t - tg <= self._hyg.max_gap_s:
                 self._correct_gyro(g, t - tg)
 
     # ---- the filter ---------------------------------------------------------------------------
 
-    def _input_accel(self, w: Vec3, tau: Vec3) -> Vec3:
-        """Euler's equation (eq 7) without the disturbance: ``J^-1 (tau - omega x J omega)``."""
-        j = self.inertia_kg_m2
-        assert j is not None
-        jw = (j[0] * w[0], j[1] * w[1], j[2] * w[2])
-        g = quat.cross(w, jw)
-        return ((tau[0] - g[0]) / j[0], (tau[1] - g[1]) / j[1], (tau[2] - g[2]) / j[2])
-
     def _accel_total(self) -> Vec3:
         """Angular acceleration now: the filter's, plus the torque model's when it is on."""
         a = self._a
-        if not self._input_on:
+        if not self._torque.on:
             return a
-        au = self._input_accel(self._w, self._tau_act)
+        au = self._torque.accel_now(self._w)
         return (a[0] + au[0], a[1] + au[1], a[2] + au[2])
 
     def _predict(self, dt: float) -> None:
@@ -473,164 +445,67 @@ class RateEstimator:
         J omega)`` (eq 7) to the nominal; its mean over the interval is used.
         """
         w, a = self._w, self._a
-        if self._input_on:
-            tc, ta = self._tau_cmd, self._tau_act
-            e, f = self._lag_factors(dt)
-            tau_mean = (
-                tc[0] + (ta[0] - tc[0]) * f,
-                tc[1] + (ta[1] - tc[1]) * f,
-                tc[2] + (ta[2] - tc[2]) * f,
-            )
-            self._tau_act = (
-                tc[0] + (ta[0] - tc[0]) * e,
-                tc[1] + (ta[1] - tc[1]) * e,
-                tc[2] + (ta[2] - tc[2]) * e,
-            )
-            au = self._input_accel(w, tau_mean)
+        tm = self._torque
+        if tm.on:
+            au = tm.accel(w, tm.advance(dt))
             a = (a[0] + au[0], a[1] + au[1], a[2] + au[2])
         hdt = 0.5 * dt
         # Nominal attitude, eq 6 integrated at the mid-step rate omega + a dt / 2.
-        step = (
-            (w[0] + a[0] * hdt) * dt,
-            (w[1] + a[1] * hdt) * dt,
-            (w[2] + a[2] * hdt) * dt,
+        dq = quat.from_rotvec(
+            ((w[0] + a[0] * hdt) * dt, (w[1] + a[1] * hdt) * dt, (w[2] + a[2] * hdt) * dt)
         )
-        dq = quat.from_rotvec(step)
         self._q = quat.mul(self._q, dq)
         self._w = (w[0] + a[0] * dt, w[1] + a[1] * dt, w[2] + a[2] * dt)
-        # Error dynamics: delta_theta is carried into the new nominal frame by exp(-[step x]).
-        self._fill_F(quat.to_matrix(quat.conj(dq)), w, dt)
-        # filterpy's KalmanFilter.predict(F=F, Q=Q) on the zero error state: the same
-        # dot(dot(F, P), F.T) + Q (bit for bit), without its F x, B u, 1.0 * and prior copies
-        # (about 5 us of 9 per call, on the in-process loop's hot path).
-        kf = self._kf
-        F = self._F
-        kf.P = np.dot(np.dot(F, kf.P), F.T) + self._process_noise(dt)
-
-    def _lag_factors(self, dt: float) -> tuple[float, float]:
-        """The actuator lag over dt: the decay ``exp(-dt / lag)`` and the mean of the lag's
-        response over the interval (both 0 without a lag); the last dt's are kept."""
-        if dt == self._lag_dt:
-            return self._lag_ef
-        lag = self.actuator_time_constant_s
-        e = math.exp(-dt / lag) if lag > 0.0 else 0.0
-        f = lag / dt * (1.0 - e) if lag > 0.0 else 0.0
-        self._lag_dt, self._lag_ef = dt, (e, f)
-        return e, f
-
-    def _fill_F(self, r: tuple[Vec3, Vec3, Vec3], w: Vec3, dt: float) -> None:
-        """Write F's entries for this interval: the error rotation ``exp(-[step x])`` (r), the
-        dt diagonals when dt changed, and the gyroscopic block while the torque model is on
-        (its diagonal stays 1), in one assignment with the rotation."""
-        F = self._F
-        if dt != self._F_dt:
-            h2 = 0.5 * dt * dt
-            F.flat[_F_DT_IDX] = (dt, dt, dt, h2, h2, h2, dt, dt, dt)
-            self._F_dt = dt
-        if not self._input_on:
-            F.flat[_F_ROT_IDX] = (*r[0], *r[1], *r[2])
-            return
-        # d/domega of -J^-1 (omega x J omega) = -J^-1 ([omega x] J - [J omega x]).
-        j = self.inertia_kg_m2
-        assert j is not None
-        wx, wy, wz = w
-        hx, hy, hz = j[0] * wx, j[1] * wy, j[2] * wz
-        # m = [omega x] J - [J omega x], row by row.
-        m01 = -wz * j[1] + hz
-        m02 = wy * j[2] - hy
-        m10 = wz * j[0] - hz
-        m12 = -wx * j[2] + hx
-        m20 = -wy * j[0] + hy
-        m21 = wx * j[1] - hx
-        F.flat[_F_ROT_WW_IDX] = (
-            *r[0],
-            *r[1],
-            *r[2],
-            -dt * m01 / j[0],
-            -dt * m02 / j[0],
-            -dt * m10 / j[1],
-            -dt * m12 / j[1],
-            -dt * m20 / j[2],
-            -dt * m21 / j[2],
+        # Error dynamics: delta_theta is carried into the new nominal frame by exp(-[step x]);
+        # with the torque model, the rate error feels the gyroscopic term's Jacobian.
+        s = self.settings
+        self._cov.predict(
+            quat.to_matrix(quat.conj(dq)),
+            tm.gyro_jacobian(w, dt) if tm.on else None,
+            dt,
+            (
+                self._gyro_active(),
+                s.disturbance_jerk_psd if tm.on else s.angular_jerk_psd,
+                s.gyro_bias_random_walk,
+            ),
         )
-
-    def _process_noise(self, dt: float) -> FloatArray:
-        """Q of an interval dt (12 x 12), from a small cache keyed by dt and the model."""
-        gyro, inp = self._gyro_active(), self._input_on
-        last = self._q_last
-        if last is not None and last[0] == dt and last[1] == gyro and last[2] == inp:
-            return last[3]  # the interval repeats (vehicle clocks tick in us or ms)
-        # Keyed by dt to the nanosecond: float timestamps make 0.004 and 0.0040000000000000036.
-        key = (round(dt, 9), gyro, inp)
-        Q = self._q_cache.get(key)
-        if Q is None:
-            psd = self.disturbance_jerk_psd if self._input_on else self.angular_jerk_psd
-            c = q_chain(key[0], psd)
-            qb = self.gyro_bias_random_walk**2 * dt if key[1] else 0.0
-            Q = np.zeros((DIM_X, DIM_X))
-            Q.flat[_Q_IDX] = [v for v in c for _ in range(3)] + [qb, qb, qb]
-            if len(self._q_cache) >= _Q_CACHE_SIZE:
-                self._q_cache.clear()
-            self._q_cache[key] = Q
-        self._q_last = (dt, gyro, inp, Q)
-        return Q
 
     def _inflate(self, dt: float) -> None:
         """Add MANEUVER_BOOST times the process noise of dt to the covariance."""
-        dt = min(max(dt, 0.0), self.max_gap_s)
+        dt = min(max(dt, 0.0), self._hyg.max_gap_s)
         # Scaled from the manoeuvring model's PSD even when the torque model is on: a surprise
         # is a manoeuvre nobody commanded.
-        c = q_chain(dt, self.angular_jerk_psd * MANEUVER_BOOST)
-        extra = np.zeros((DIM_X, DIM_X))
-        extra.flat[_Q_IDX] = [v for v in c for _ in range(3)] + [0.0, 0.0, 0.0]
-        self._kf.P = self._kf.P + extra
+        self._cov.inflate(dt, self.settings.angular_jerk_psd * MANEUVER_BOOST)
 
-    def _correct(self, z: Vec3, H: FloatArray | None, R: FloatArray) -> bool:
-        """One gated update (:func:`gated_update`; H None: the attitude at tau 0, ``H = [I 0 0
-        0]`` and R the attitude noise, by slices); on acceptance fold the error into the
-        nominal state."""
-        kf = self._kf
-        P = kf.P
-        if H is None:
-            S = P[TH, TH].tolist()
-            r = self._r_att
-            S[0][0] += r
-            S[1][1] += r
-            S[2][2] += r
-            got = gated_update_blocks(P, P[:, TH], S, z, self.gate_sigma)
-        else:
-            got = gated_update(P, z, H, R, self.gate_sigma)
-        self.last_mahalanobis = got[2]
-        if got[0] is None:
-            return False
-        dx, kf.P = got[0], got[1]
+    def _fold(self, dx: list[float]) -> None:
+        """The error-state reset: fold an accepted correction into the nominal state."""
         self._q = quat.normalize(quat.mul(self._q, quat.from_rotvec((dx[0], dx[1], dx[2]))))
         w, a, b = self._w, self._a, self._bias
         self._w = (w[0] + dx[3], w[1] + dx[4], w[2] + dx[5])
         self._a = (a[0] + dx[6], a[1] + dx[7], a[2] + dx[8])
         self._bias = (b[0] + dx[9], b[1] + dx[10], b[2] + dx[11])
-        return True
 
     def _correct_attitude(self, q_m: Quat, tau: float) -> bool:
+        """One gated attitude update; at the filter's time (tau 0) by slices of P."""
+        gate = self.settings.gate_sigma
         if tau <= 0.0:
             z = quat.to_rotvec(quat.mul(quat.conj(self._q), q_m))
-            return self._correct(z, None, self._R_att)
-        # The measurement is tau older than the filter: compare with the nominal then.
-        w, a = self._w, self._accel_total()
-        h = 0.5 * tau * tau
-        back = (
-            -w[0] * tau + a[0] * h,
-            -w[1] * tau + a[1] * h,
-            -w[2] * tau + a[2] * h,
-        )
-        q_ref = quat.mul(self._q, quat.from_rotvec(back))
-        H = self._H_att.copy()
-        H[:, W] = -tau * np.eye(3)
-        H[:, A] = h * np.eye(3)
-        z = quat.to_rotvec(quat.mul(quat.conj(q_ref), q_m))
-        return self._correct(z, H, self._R_att)
+            dx = self._cov.update_attitude(z, self._r_att, gate)
+        else:
+            # The measurement is tau older than the filter: compare with the nominal then.
+            w, a = self._w, self._accel_total()
+            h = 0.5 * tau * tau
+            back = (-w[0] * tau + a[0] * h, -w[1] * tau + a[1] * h, -w[2] * tau + a[2] * h)
+            q_ref = quat.mul(self._q, quat.from_rotvec(back))
+            z = quat.to_rotvec(quat.mul(quat.conj(q_ref), q_m))
+            dx = self._cov.update(z, _h_attitude(tau), self._R_att, gate)
+        if dx is None:
+            return False
+        self._fold(dx)
+        return True
 
     def _correct_gyro(self, g: Vec3, tau: float) -> bool:
+        """One gated gyro update of a sample tau older than the filter."""
         w, a, b = self._w, self._accel_total(), self._bias
         if tau > 0.0:
             z = (
@@ -638,12 +513,15 @@ class RateEstimator:
                 g[1] - (w[1] - a[1] * tau + b[1]),
                 g[2] - (w[2] - a[2] * tau + b[2]),
             )
-            H = self._H_gyro.copy()
-            H[:, A] = -tau * np.eye(3)
+            H = _h_gyro(tau)
         else:
             z = (g[0] - (w[0] + b[0]), g[1] - (w[1] + b[1]), g[2] - (w[2] + b[2]))
             H = self._H_gyro
-        return self._correct(z, H, self._R_gyro)
+        dx = self._cov.update(z, H, self._R_gyro, self.settings.gate_sigma)
+        if dx is None:
+            return False
+        self._fold(dx)
+        return True
 
     def _advance(self, t: float) -> float:
         """Predict up to t if it is ahead; return how far t lies behind the filter (>= 0)."""
@@ -667,29 +545,19 @@ class RateEstimator:
         authority, as the vehicle clips it. Raises ValueError without an inertia or on a
         non-finite torque.
         """
-        if self.inertia_kg_m2 is None:
-            raise ValueError("command_torque needs the estimator's inertia_kg_m2")
-        t = float(tau_nm[0]), float(tau_nm[1]), float(tau_nm[2])
-        if not _finite3(t):
-            raise ValueError(f"commanded torque {tau_nm!r} is not finite")
-        lim = self.torque_limit_nm
-        if lim is not None:
-            t = (
-                max(-lim[0], min(lim[0], t[0])),
-                max(-lim[1], min(lim[1], t[1])),
-                max(-lim[2], min(lim[2], t[2])),
-            )
-        advanced = self._initialized and t_s > self._t and t_s - self._t <= self.max_gap_s
+        tm = self._torque
+        t = tm.checked(tau_nm)
+        advanced = self._initialized and t_s > self._t and t_s - self._t <= self._hyg.max_gap_s
         if advanced:
             self._advance(float(t_s))  # the old command held until now
-        if not self._input_on:
-            self._input_on = True
+        if not tm.on:
+            tm.on = True
             # From now on omegadot is the unexplained part: restart its uncertainty there.
             if self._initialized:
-                au = self._input_accel(self._w, self._tau_act)
+                au = tm.accel_now(self._w)
                 a = self._a
                 self._a = (a[0] - au[0], a[1] - au[1], a[2] - au[2])
-        self._tau_cmd = t
+        tm.tau_cmd = t
         if advanced:
             self._estimate = None  # made when asked for (the next update usually comes first)
 
@@ -710,34 +578,23 @@ class RateEstimator:
         est = self._estimate = self._make_estimate()
         return est
 
-    def _stream_time_ok(self, t: float, last: float) -> bool:
-        if t == last:
-            self.rejected_duplicate += 1
-            return False
-        if not t > last:  # backwards, or NaN
-            self.rejected_backwards += 1
-            return False
-        return True
-
     def _on_attitude(self, q: Quat, t: float) -> None:
-        if not self._stream_time_ok(t, self._t_att):
+        hyg = self._hyg
+        t_prev_att = hyg.admit_attitude(t)
+        if t_prev_att is None:
             return
-        t_prev_att = self._t_att
-        self._t_att = t
         try:
             q_m = quat.normalize(q)
         except quat.QuaternionError:
-            self.rejected_outlier += 1
+            hyg.rejected_outlier += 1
             return
         if not self._initialized:
             self._init(q_m, t)
             return
-        if t - self._t > self.max_gap_s:
-            self.resets += 1
-            self._init(q_m, t)
-            return
-        if self._t - t > self.max_gap_s:
-            self.rejected_backwards += 1  # stale: far behind the gyro stream
+        timing = hyg.against_filter(t, self._t)
+        if timing != FRESH:
+            if timing == GAP:
+                self._init(q_m, t)
             return
         tau = self._advance(t)
         accepted = self._correct_attitude(q_m, tau)
@@ -749,39 +606,33 @@ class RateEstimator:
             accepted = self._correct_attitude(q_m, tau)
         if accepted:
             self._n_att += 1
-            self._outlier_run = 0
+            hyg.outlier_run = 0
             self._t_att_ok = max(self._t_att_ok, t)
-            return
-        self.rejected_outlier += 1
-        self._outlier_run += 1
-        if self._outlier_run >= self.outlier_reset_count:
+        elif hyg.outlier():
             # The measurements agree with each other, not with the filter: trust them.
-            self.resets += 1
-            self._bias_var = self.initial_bias_std_rad_s**2
+            self._bias_var = self.settings.initial_bias_std_rad_s**2
             self._init(q_m, t)
 
     def _on_gyro(self, g: Vec3, t: float) -> None:
-        if self.mode == "attitude-only":
+        if self.settings.mode == "attitude-only":
             return
-        if not self._stream_time_ok(t, self._t_gyro):
+        hyg = self._hyg
+        t_prev_gyro = hyg.admit_gyro(t)
+        if t_prev_gyro is None:
             return
-        t_prev_gyro = self._t_gyro
-        self._t_gyro = t
         if not _finite3(g):
-            self.rejected_outlier += 1
+            hyg.rejected_outlier += 1
             return
         self._gyro_seen = True
         self._last_gyro = (t, g)
         if not self._initialized:
             return
-        if t - self._t > self.max_gap_s:
-            # Nothing heard for too long: wait for an attitude sample to start again.
-            self.resets += 1
-            self._bias_var = float(self._kf.P[9, 9])
-            self._clear()
-            return
-        if self._t - t > self.max_gap_s:
-            self.rejected_backwards += 1
+        timing = hyg.against_filter(t, self._t)
+        if timing != FRESH:
+            if timing == GAP:
+                # Nothing heard for too long: wait for an attitude sample to start again.
+                self._bias_var = float(self._cov.P[9, 9])
+                self._clear()
             return
         tau = self._advance(t)
         if self._correct_gyro(g, tau):
@@ -789,26 +640,27 @@ class RateEstimator:
         # As for attitude: a spike stays out, a real change in rate gets in on the retry.
         self._inflate(t - t_prev_gyro)
         if not self._correct_gyro(g, tau):
-            self.rejected_outlier += 1
+            hyg.rejected_outlier += 1
 
     def _make_estimate(self) -> RateEstimate:
+        hyg = self._hyg
+        init = self._initialized
         healthy = (
-            self._initialized
+            init
             and self._n_att >= WARMUP_SAMPLES
-            and self._t - self._t_att_ok <= self.max_gap_s
+            and self._t - self._t_att_ok <= hyg.max_gap_s
             and _finite3(self._w)
         )
-        a = self._accel_total()
         return RateEstimate(
-            t_s=self._t if self._initialized else math.nan,
+            t_s=self._t if init else math.nan,
             q=self._q,
             omega_rad_s=self._w,
-            omegadot_rad_s2=a,
+            omegadot_rad_s2=self._accel_total(),
             bias_rad_s=self._bias,
             healthy=healthy,
-            mode=self.active_mode if self._initialized else "none",
-            rejected_duplicate=self.rejected_duplicate,
-            rejected_backwards=self.rejected_backwards,
-            rejected_outlier=self.rejected_outlier,
-            resets=self.resets,
+            mode=self.active_mode if init else "none",
+            rejected_duplicate=hyg.rejected_duplicate,
+            rejected_backwards=hyg.rejected_backwards,
+            rejected_outlier=hyg.rejected_outlier,
+            resets=hyg.resets,
         )
