@@ -89,6 +89,7 @@ from qst_mav.estimation.kernels import (
     inv3_rows,
     q_chain,
 )
+from qst_mav.estimation.nominal import attitude_innovation, fold_rotation, propagate_attitude
 from qst_mav.estimation.torque_model import TorqueModel
 from qst_mav.quat import FloatArray, Quat, Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
@@ -449,18 +450,14 @@ class RateEstimator:
         if tm.on:
             au = tm.accel(w, tm.advance(dt))
             a = (a[0] + au[0], a[1] + au[1], a[2] + au[2])
-        hdt = 0.5 * dt
         # Nominal attitude, eq 6 integrated at the mid-step rate omega + a dt / 2.
-        dq = quat.from_rotvec(
-            ((w[0] + a[0] * hdt) * dt, (w[1] + a[1] * hdt) * dt, (w[2] + a[2] * hdt) * dt)
-        )
-        self._q = quat.mul(self._q, dq)
+        self._q, r = propagate_attitude(self._q, w, a, dt)
         self._w = (w[0] + a[0] * dt, w[1] + a[1] * dt, w[2] + a[2] * dt)
-        # Error dynamics: delta_theta is carried into the new nominal frame by exp(-[step x]);
-        # with the torque model, the rate error feels the gyroscopic term's Jacobian.
+        # Error dynamics: delta_theta is carried into the new nominal frame by exp(-[step x])
+        # (r); with the torque model, the rate error feels the gyroscopic term's Jacobian.
         s = self.settings
         self._cov.predict(
-            quat.to_matrix(quat.conj(dq)),
+            r,
             tm.gyro_jacobian(w, dt) if tm.on else None,
             dt,
             (
@@ -479,7 +476,7 @@ class RateEstimator:
 
     def _fold(self, dx: list[float]) -> None:
         """The error-state reset: fold an accepted correction into the nominal state."""
-        self._q = quat.normalize(quat.mul(self._q, quat.from_rotvec((dx[0], dx[1], dx[2]))))
+        self._q = fold_rotation(self._q, dx[0], dx[1], dx[2])
         w, a, b = self._w, self._a, self._bias
         self._w = (w[0] + dx[3], w[1] + dx[4], w[2] + dx[5])
         self._a = (a[0] + dx[6], a[1] + dx[7], a[2] + dx[8])
@@ -489,7 +486,7 @@ class RateEstimator:
         """One gated attitude update; at the filter's time (tau 0) by slices of P."""
         gate = self.settings.gate_sigma
         if tau <= 0.0:
-            z = quat.to_rotvec(quat.mul(quat.conj(self._q), q_m))
+            z = attitude_innovation(self._q, q_m)
             dx = self._cov.update_attitude(z, self._r_att, gate)
         else:
             # The measurement is tau older than the filter: compare with the nominal then.
@@ -497,7 +494,7 @@ class RateEstimator:
             h = 0.5 * tau * tau
             back = (-w[0] * tau + a[0] * h, -w[1] * tau + a[1] * h, -w[2] * tau + a[2] * h)
             q_ref = quat.mul(self._q, quat.from_rotvec(back))
-            z = quat.to_rotvec(quat.mul(quat.conj(q_ref), q_m))
+            z = attitude_innovation(q_ref, q_m)
             dx = self._cov.update(z, _h_attitude(tau), self._R_att, gate)
         if dx is None:
             return False
@@ -651,16 +648,17 @@ class RateEstimator:
             and self._t - self._t_att_ok <= hyg.max_gap_s
             and _finite3(self._w)
         )
+        # Positional: a frozen dataclass's keyword construction costs a third more here.
         return RateEstimate(
-            t_s=self._t if init else math.nan,
-            q=self._q,
-            omega_rad_s=self._w,
-            omegadot_rad_s2=self._accel_total(),
-            bias_rad_s=self._bias,
-            healthy=healthy,
-            mode=self.active_mode if init else "none",
-            rejected_duplicate=hyg.rejected_duplicate,
-            rejected_backwards=hyg.rejected_backwards,
-            rejected_outlier=hyg.rejected_outlier,
-            resets=hyg.resets,
+            self._t if init else math.nan,
+            self._q,
+            self._w,
+            self._accel_total(),
+            self._bias,
+            healthy,
+            self.active_mode if init else "none",
+            hyg.rejected_duplicate,
+            hyg.rejected_backwards,
+            hyg.rejected_outlier,
+            hyg.resets,
         )

@@ -38,6 +38,7 @@ TH, W, A, B = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 DIM_X = 12
 
 Rows3 = tuple[Vec3, Vec3, Vec3]
+Rot9 = tuple[float, float, float, float, float, float, float, float, float]
 
 
 def _flat_index(rows: list[int], cols: list[int]) -> np.ndarray:
@@ -205,12 +206,13 @@ class ErrorCovariance:
 
     def predict(
         self,
-        r: Rows3,
+        r: Rot9,
         gyro_jac: tuple[float, float, float, float, float, float] | None,
         dt: float,
         q_key: tuple[bool, float, float],
     ) -> None:
-        """``P <- F P F^T + Q`` over dt, F with the error rotation r (``exp(-[step x])``) and,
+        """``P <- F P F^T + Q`` over dt, F with the error rotation r (``exp(-[step x])``,
+        row-major) and,
         while the torque model is on, the gyroscopic off-diagonal rate entries ``gyro_jac``
         (:meth:`TorqueModel.gyro_jacobian`). ``q_key`` is (bias walks, jerk PSD, bias random
         walk). The same ``dot(dot(F, P), F.T) + Q`` as filterpy's ``KalmanFilter.predict(F=F,
@@ -221,9 +223,9 @@ class ErrorCovariance:
             F.flat[_F_DT_IDX] = (dt, dt, dt, h2, h2, h2, dt, dt, dt)
             self._F_dt = dt
         if gyro_jac is None:
-            F.flat[_F_ROT_IDX] = (*r[0], *r[1], *r[2])
+            F.flat[_F_ROT_IDX] = r
         else:
-            F.flat[_F_ROT_WW_IDX] = (*r[0], *r[1], *r[2], *gyro_jac)
+            F.flat[_F_ROT_WW_IDX] = r + gyro_jac
         kf = self.kf
         kf.P = np.dot(np.dot(F, kf.P), self._FT) + self._process_noise(dt, q_key)
 
