@@ -173,6 +173,33 @@ def to_euler(q: Quat) -> Vec3:
     return (roll, pitch, yaw)
 
 
+def euler_rates_to_body(
+    roll: float, pitch: float, droll: float, dpitch: float, dyaw: float
+) -> Vec3:
+    """ZYX Euler-angle rates to body rates, ``omega = W(roll, pitch) (roll', pitch', yaw')``.
+
+    W is regular everywhere; its inverse (:func:`body_to_euler_rates`) has ``1/cos(pitch)``
+    and is singular at pitch = +/-90 deg. The one copy of the ZYX rate kinematics: the plant's
+    hard stops, the rig bridge's rate filter and the Euler references use it.
+    """
+    sr, cr = math.sin(roll), math.cos(roll)
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    return (
+        droll - sp * dyaw,
+        cr * dpitch + sr * cp * dyaw,
+        -sr * dpitch + cr * cp * dyaw,
+    )
+
+
+def body_to_euler_rates(roll: float, pitch: float, omega: Vec3) -> Vec3:
+    """Body rates to ZYX Euler-angle rates ``(roll', pitch', yaw')``, the inverse of
+    :func:`euler_rates_to_body` (singular at pitch = +/-90 deg)."""
+    sr, cr = math.sin(roll), math.cos(roll)
+    cp, tp = math.cos(pitch), math.tan(pitch)
+    wx, wy, wz = omega
+    return (wx + (sr * wy + cr * wz) * tp, cr * wy - sr * wz, (sr * wy + cr * wz) / cp)
+
+
 def skew(v: Vec3) -> Mat3:
     """``[v x]`` of eq 9: ``skew(a) @ b == cross(a, b)``."""
     x, y, z = v

@@ -175,3 +175,29 @@ def test_batched_versions_match_single(a, b):
 def test_mavlink_convention_body_x_forward_yaw_90_points_east():
     q = quat.from_euler(0.0, 0.0, math.pi / 2)
     assert close(quat.rotate(q, (1.0, 0.0, 0.0)), (0.0, 1.0, 0.0))  # NED: east is +y
+
+
+# ---- ZYX Euler-rate kinematics (the one copy) --------------------------------------------------
+
+_ang = st.floats(-3.0, 3.0, allow_nan=False)
+_tilt = st.floats(-1.4, 1.4, allow_nan=False)  # away from pitch = +/-90 deg
+_rate = st.floats(-5.0, 5.0, allow_nan=False)
+
+
+@given(_ang, _tilt, _ang, _rate, _rate, _rate)
+def test_euler_rates_to_body_is_the_quaternion_kinematics(roll, pitch, yaw, dr, dp, dy):
+    # Independent oracle: differentiate from_euler along the Euler rates (central difference)
+    # and read the body rate from qdot (eq 6 inverted).
+    h = 1e-6
+    qp = quat.from_euler(roll + dr * h, pitch + dp * h, yaw + dy * h)
+    qm = quat.from_euler(roll - dr * h, pitch - dp * h, yaw - dy * h)
+    q = quat.from_euler(roll, pitch, yaw)
+    qd = tuple((a - b) / (2 * h) for a, b in zip(qp, qm, strict=True))
+    w = quat.omega_from_qdot(q, qd)
+    assert quat.euler_rates_to_body(roll, pitch, dr, dp, dy) == pytest.approx(w, abs=1e-6)
+
+
+@given(_ang, _tilt, st.tuples(_rate, _rate, _rate))
+def test_body_to_euler_rates_inverts_euler_rates_to_body(roll, pitch, w):
+    back = quat.euler_rates_to_body(roll, pitch, *quat.body_to_euler_rates(roll, pitch, w))
+    assert back == pytest.approx(w, abs=1e-9 / math.cos(pitch) ** 2)

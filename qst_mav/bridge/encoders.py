@@ -8,12 +8,14 @@ therefore the ZYX Euler sequence
     q_ned_frd = q_z(yaw) * q_y(pitch) * q_x(roll)        (= qst_mav.quat.from_euler)
 
 with each angle ``sign * counts * 2 pi / counts_per_rev``; counts are zero where the encoders
-were reset (the rig level, nose on the yaw reference). The same order is used by the SITL plant
-(``sitl.plant.encoder_counts``), so the simulated and the real rig report alike.
+were reset (the rig level, nose on the yaw reference). The counting itself is
+:mod:`qst_mav.encoder_model`'s, the one model the SITL plant and the sim rig use too, so the
+simulated and the real rig report alike.
 
 Rates: the rig has no gyro. :class:`GimbalRateFilter` differentiates the three angles through
 Quanser's own second-order filter (``wc = 2 pi 20 rad/s``, ``zeta = 0.6``, the SETUP_LAB_HOVER
-scripts) and turns the Euler-angle rates into body rates with the ZYX kinematics; the companion's
+scripts) and turns the Euler-angle rates into body rates with the ZYX kinematics
+(:func:`qst_mav.quat.euler_rates_to_body`); the companion's
 estimator makes its own, the bridge's go into ATTITUDE_QUATERNION for monitors and logs.
 """
 
@@ -22,11 +24,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from qst_mav import quat
+from qst_mav import encoder_model, quat
 from qst_mav.config import Config, ConfigError
+from qst_mav.encoder_model import Counts3
 from qst_mav.quat import Quat, Vec3
 
-Counts3 = tuple[int, int, int]  # yaw, pitch, roll
+__all__ = ["Counts3", "EncoderGeometry", "GimbalRateFilter", "body_rates_from_euler_rates"]
+
+# ZYX kinematics, Euler-angle rates to body rates (p, q, r): the one copy in qst_mav.quat.
+body_rates_from_euler_rates = quat.euler_rates_to_body
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,9 +79,7 @@ class EncoderGeometry:
 
     def angles(self, counts: Counts3) -> Vec3:
         """(yaw, pitch, roll) in rad from (yaw, pitch, roll) counts."""
-        k = self.rad_per_count
-        s = self.sign
-        return (s[0] * counts[0] * k, s[1] * counts[1] * k, s[2] * counts[2] * k)
+        return encoder_model.angles_from_counts(counts, self.counts_per_rev, self.sign)
 
     def attitude(self, counts: Counts3) -> Quat:
         """``q_z(yaw) q_y(pitch) q_x(roll)``, body FRD to NED, from the three counts."""
@@ -84,9 +88,9 @@ class EncoderGeometry:
 
     def counts(self, yaw_rad: float, pitch_rad: float, roll_rad: float) -> Counts3:
         """The counts an encoder set with this geometry reports for the three angles."""
-        k = self.counts_per_rev / (2.0 * math.pi)
-        s = self.sign
-        return (round(s[0] * yaw_rad * k), round(s[1] * pitch_rad * k), round(s[2] * roll_rad * k))
+        return encoder_model.counts_from_angles(
+            yaw_rad, pitch_rad, roll_rad, self.counts_per_rev, self.sign
+        )
 
     def range_fault(self, counts: Counts3) -> str | None:
         """None inside the mechanical range, else what left it (for STATUSTEXT and the log)."""
@@ -102,19 +106,6 @@ class EncoderGeometry:
                 f"+/-{math.degrees(self.roll_limit_rad):.1f} deg"
             )
         return None
-
-
-def body_rates_from_euler_rates(
-    roll: float, pitch: float, rolld: float, pitchd: float, yawd: float
-) -> Vec3:
-    """ZYX kinematics: Euler-angle rates to body rates (p, q, r) in rad/s."""
-    sr, cr = math.sin(roll), math.cos(roll)
-    sp, cp = math.sin(pitch), math.cos(pitch)
-    return (
-        rolld - yawd * sp,
-        pitchd * cr + yawd * sr * cp,
-        -pitchd * sr + yawd * cr * cp,
-    )
 
 
 class GimbalRateFilter:

@@ -3,7 +3,8 @@
 The plant is stepped at ``cfg.plant.step_s`` up to the bridge clock whenever the rig is touched,
 with the voltages last written held over those steps (what a DAC does). Encoder reads report
 the plant's true ZYX gimbal angles quantized at ``cfg.sensors.encoder_counts_per_rev``
-(``sitl.plant.encoder_counts``, the same function the SITL vehicle uses) and multiplied by the
+(:func:`qst_mav.encoder_model.encoder_counts`, the one encoder model the SITL plant and the
+bridge's geometry use) and multiplied by the
 configured encoder signs, as the real encoders would report them; yaw counts are unwrapped so
 they count turns like a real incremental encoder. Voltages go in through
 ``Plant.command_voltages``, the same lag and Quanser forward model as the SITL's own actuators.
@@ -16,8 +17,9 @@ import numpy as np
 
 from qst_mav.bridge.rig import Clock, Counts3, EncoderReading, RigError, Volts4
 from qst_mav.config import Config, ConfigError
+from qst_mav.encoder_model import encoder_counts
 from qst_mav.quat import Quat
-from sitl.plant import Plant, encoder_counts
+from sitl.plant import Plant
 
 
 class SimRig:

@@ -1,0 +1,112 @@
+"""The plant's rigid-body dynamics (eq 6-7) and their RK4 step.
+
+``qdot = 1/2 S(q) omega``, ``J omegadot = -[omega x] J omega + u + d`` with a diagonal
+(principal) inertia J, integrated by classical RK4 with the torque held over the step
+(zero-order hold) and the quaternion renormalized after each step. The state is one tuple of 7
+floats with the named slices :data:`Q` and :data:`OMEGA`; :func:`f` is the right-hand side
+``f(t, x, u, params)``. No gravity torque: the Quanser rig is balanced about its pivot and the
+paper's model has none.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from qst_mav.quat import Vec3
+
+__all__ = ["OMEGA", "BodyParams", "Q", "State", "f", "rk4_step"]
+
+# Named slices of the 7-float state tuple x.
+Q = slice(0, 4)
+OMEGA = slice(4, 7)
+
+State = tuple[float, float, float, float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class BodyParams:
+    """Principal inertia (kg m^2) of the rigid body of eq 7."""
+
+    jx: float
+    jy: float
+    jz: float
+
+
+def f(t: float, x: Sequence[float], u: Vec3, p: BodyParams) -> State:
+    """Right-hand side of eq 6-7: ``xdot`` for ``x = (q, omega)`` and total body torque u.
+
+    ``qdot = 1/2 S(q) omega`` (eq 6); ``omegadot = J^-1 (-[omega x] J omega + u)`` (eq 7, with
+    the disturbance d already added into u). Autonomous: t is accepted for the usual signature.
+    """
+    qw, qx, qy, qz, wx, wy, wz = x
+    jx, jy, jz = p.jx, p.jy, p.jz
+    return (
+        0.5 * (-qx * wx - qy * wy - qz * wz),
+        0.5 * (qw * wx - qz * wy + qy * wz),
+        0.5 * (qz * wx + qw * wy - qx * wz),
+        0.5 * (-qy * wx + qx * wy + qw * wz),
+        (u[0] - (jz - jy) * wy * wz) / jx,
+        (u[1] - (jx - jz) * wz * wx) / jy,
+        (u[2] - (jy - jx) * wx * wy) / jz,
+    )
+
+
+def rk4_step(t: float, x: State, u: Vec3, p: BodyParams, h: float) -> State:
+    """One classical RK4 step of :func:`f` with u held, then the quaternion renormalized.
+
+    The four stages are :func:`f` written out inline on plain floats (the plant's hot path:
+    no stage tuples, no calls); the arithmetic is the same, term for term, so the result is
+    bit-identical to the generic form (``tests/test_plant.py``). t is unused (f is autonomous).
+    """
+    hh = 0.5 * h
+    h6 = h / 6.0
+    jx, jy, jz = p.jx, p.jy, p.jz
+    cx, cy, cz = jz - jy, jx - jz, jy - jx
+    u0, u1, u2 = u
+    x0, x1, x2, x3, x4, x5, x6 = x
+    # Stage a: f at x.
+    a0 = 0.5 * (-x1 * x4 - x2 * x5 - x3 * x6)
+    a1 = 0.5 * (x0 * x4 - x3 * x5 + x2 * x6)
+    a2 = 0.5 * (x3 * x4 + x0 * x5 - x1 * x6)
+    a3 = 0.5 * (-x2 * x4 + x1 * x5 + x0 * x6)
+    a4 = (u0 - cx * x5 * x6) / jx
+    a5 = (u1 - cy * x6 * x4) / jy
+    a6 = (u2 - cz * x4 * x5) / jz
+    # Stage b: f at x + h/2 a.
+    s0, s1, s2, s3 = x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3
+    s4, s5, s6 = x4 + hh * a4, x5 + hh * a5, x6 + hh * a6
+    b0 = 0.5 * (-s1 * s4 - s2 * s5 - s3 * s6)
+    b1 = 0.5 * (s0 * s4 - s3 * s5 + s2 * s6)
+    b2 = 0.5 * (s3 * s4 + s0 * s5 - s1 * s6)
+    b3 = 0.5 * (-s2 * s4 + s1 * s5 + s0 * s6)
+    b4 = (u0 - cx * s5 * s6) / jx
+    b5 = (u1 - cy * s6 * s4) / jy
+    b6 = (u2 - cz * s4 * s5) / jz
+    # Stage c: f at x + h/2 b.
+    s0, s1, s2, s3 = x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3
+    s4, s5, s6 = x4 + hh * b4, x5 + hh * b5, x6 + hh * b6
+    c0 = 0.5 * (-s1 * s4 - s2 * s5 - s3 * s6)
+    c1 = 0.5 * (s0 * s4 - s3 * s5 + s2 * s6)
+    c2 = 0.5 * (s3 * s4 + s0 * s5 - s1 * s6)
+    c3 = 0.5 * (-s2 * s4 + s1 * s5 + s0 * s6)
+    c4 = (u0 - cx * s5 * s6) / jx
+    c5 = (u1 - cy * s6 * s4) / jy
+    c6 = (u2 - cz * s4 * s5) / jz
+    # Stage d: f at x + h c.
+    s0, s1, s2, s3 = x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3
+    s4, s5, s6 = x4 + h * c4, x5 + h * c5, x6 + h * c6
+    d0 = 0.5 * (-s1 * s4 - s2 * s5 - s3 * s6)
+    d1 = 0.5 * (s0 * s4 - s3 * s5 + s2 * s6)
+    d2 = 0.5 * (s3 * s4 + s0 * s5 - s1 * s6)
+    d3 = 0.5 * (-s2 * s4 + s1 * s5 + s0 * s6)
+    y0 = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+    y1 = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+    y2 = x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+    y3 = x3 + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
+    n = 1.0 / math.sqrt(y0 * y0 + y1 * y1 + y2 * y2 + y3 * y3)
+    z4 = x4 + h6 * (a4 + 2.0 * b4 + 2.0 * c4 + (u0 - cx * s5 * s6) / jx)
+    z5 = x5 + h6 * (a5 + 2.0 * b5 + 2.0 * c5 + (u1 - cy * s6 * s4) / jy)
+    z6 = x6 + h6 * (a6 + 2.0 * b6 + 2.0 * c6 + (u2 - cz * s4 * s5) / jz)
+    return (y0 * n, y1 * n, y2 * n, y3 * n, z4, z5, z6)
