@@ -239,7 +239,8 @@ class Plant:
         h = self.step_s
         k = self._k
         tau = self.actuators.step()
-        d = self.disturbances.at(k)
+        dist = self.disturbances
+        d = dist.constant_nm if dist.constant_only else dist.at(k)
         self._tau_applied = tau
         self.disturbance_nm = d
         x = rk4_step(k * h, self._x, (tau[0] + d[0], tau[1] + d[1], tau[2] + d[2]), self.params, h)

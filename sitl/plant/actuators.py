@@ -16,7 +16,7 @@ so both ends of the link share one normalization and one mixer:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from qst_mav.allocation import QuanserMixer, RotorMixer, from_controls
 from qst_mav.config import ActuatorConfig, actuator_torque_authority
@@ -52,6 +52,14 @@ class Actuators:
         self.voltages_v: Volts4 = _ZERO4  # what the amplifiers are told (the log's voltages)
         self.commanded_nm: Vec3 = _ZERO3
         self.produced_nm: Vec3 = _ZERO3  # lagged / produced torque
+        if self._quanser is not None:
+            self._lk = self._quanser.arm * self._quanser.kf
+            self._kt = self._quanser.kt
+        # One plant step of the lag (the command held); returns the torque produced over it.
+        self.step: Callable[[], Vec3] = {
+            "quanser": self._step_quanser,
+            "rotor": self._step_rotor,
+        }.get(ac.kind, self._step_ideal)
 
     def command_controls(self, c: Sequence[float]) -> None:
         """Normalized roll, pitch, yaw controls in -1..1 (SET_ACTUATOR_CONTROL_TARGET group 0).
@@ -122,29 +130,38 @@ class Actuators:
         self.voltages_v = v4
         self.commanded_nm = self._quanser.torques(v4)
 
-    def step(self) -> Vec3:
-        """One plant step of the lag (the command held); the torque produced over the step."""
+    def _step_ideal(self) -> Vec3:
         a = self._alpha
-        if self._quanser is None and self._rotor is None:
-            s3, c3 = self.produced_nm, self.commanded_nm
-            self.produced_nm = (
-                s3[0] + a * (c3[0] - s3[0]),
-                s3[1] + a * (c3[1] - s3[1]),
-                s3[2] + a * (c3[2] - s3[2]),
-            )
-            return self.produced_nm
+        s3, c3 = self.produced_nm, self.commanded_nm
+        self.produced_nm = (
+            s3[0] + a * (c3[0] - s3[0]),
+            s3[1] + a * (c3[1] - s3[1]),
+            s3[2] + a * (c3[2] - s3[2]),
+        )
+        return self.produced_nm
+
+    def _lag4(self) -> Volts4:
+        a = self._alpha
         s, c = self._act4, self._cmd4
-        sp = self._act4 = (
+        self._act4 = (
             s[0] + a * (c[0] - s[0]),
             s[1] + a * (c[1] - s[1]),
             s[2] + a * (c[2] - s[2]),
             s[3] + a * (c[3] - s[3]),
         )
-        if self._quanser is not None:
-            self.produced_nm = self._quanser.torques(sp)
-        else:
-            assert self._rotor is not None
-            self.produced_nm = self._rotor.torques(
-                (sp[0] * sp[0], sp[1] * sp[1], sp[2] * sp[2], sp[3] * sp[3])
-            )[0]
+        return self._act4
+
+    def _step_quanser(self) -> Vec3:
+        # QuanserMixer.torques written out (the plant's hot path): the same arithmetic.
+        vf, vb, vl, vr = self._lag4()
+        lk, kt = self._lk, self._kt
+        self.produced_nm = (lk * (vl - vr), lk * (vf - vb), kt * (vl + vr - vf - vb))
+        return self.produced_nm
+
+    def _step_rotor(self) -> Vec3:
+        assert self._rotor is not None
+        sp = self._lag4()
+        self.produced_nm = self._rotor.torques(
+            (sp[0] * sp[0], sp[1] * sp[1], sp[2] * sp[2], sp[3] * sp[3])
+        )[0]
         return self.produced_nm

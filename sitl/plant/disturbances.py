@@ -57,6 +57,8 @@ class Disturbances:
         self._sine_on = any(a > 0.0 for a in dc.sine_amplitude_nm)
         self._sine_w = 2.0 * math.pi * dc.sine_frequency_hz
         self._sine_phase: Vec3 = dc.sine_phase_rad
+        # Nothing but the constant (which the parameter protocol may change): at() is it.
+        self.constant_only = not (self._sine_on or self._pulses or self._rand_std > 0.0)
 
     def at(self, k: int) -> Vec3:
         """d held over step k: constant + scheduled pulses + a sinusoid (its value at the
