@@ -155,7 +155,8 @@ def gated_update_blocks(
     if not d <= gate_sigma:  # also rejects NaN
         return None, P, d
     # One product gives the gain K = P H^T S^-1 and dx = K z = P H^T (S^-1 z) beside it.
-    KA = PHT @ np.array(((*s0, v0), (*s1, v1), (*s2, v2)))
+    # (built flat and reshaped: a third cheaper than from nested tuples)
+    KA = PHT @ np.array((*s0, v0, *s1, v1, *s2, v2)).reshape(3, 4)
     M = P - KA[:, :3] @ PHT.T
     Pn = M + M.T  # (M + M^T) / 2, halved in place
     Pn *= 0.5
