@@ -18,7 +18,7 @@ from scipy.integrate import solve_ivp
 from qst_mav import quat
 from qst_mav.allocation import QuanserMixer, from_controls
 from qst_mav.config import Config, load_dict
-from sitl.plant import (
+from qst_mav.sitl.plant import (
     LOG_COLUMNS,
     OMEGA,
     BodyParams,
@@ -396,7 +396,10 @@ def test_rig_attitude_is_quantized_to_encoder_counts():
 )
 def test_encoder_counts_round_trip(yaw, pitch, roll):
     q = attitude_from_encoder_counts(yaw, pitch, roll, 8192)
-    assert encoder_counts(q, 8192) == (yaw, pitch, roll)
+    c = encoder_counts(q, 8192)
+    # Yaw comes back within one turn: +4096 counts (+180 deg) may read as -4096, the same
+    # angle (the sim rig unwraps turns like a real incremental encoder).
+    assert ((c[0] - yaw) % 8192, c[1], c[2]) == (0, pitch, roll)
     assert quantize_attitude(q, 8192) == pytest.approx(q, abs=1e-12)
 
 
@@ -437,7 +440,7 @@ def test_log_row_has_the_contract_columns():
 
 def test_rk4_step_is_the_generic_rk4_of_f_bit_for_bit() -> None:
     """The written-out RK4 stages are the textbook form of ``f`` term for term."""
-    from sitl.plant import BodyParams, f, rk4_step
+    from qst_mav.sitl.plant import BodyParams, f, rk4_step
 
     def generic(x: tuple[float, ...], u: tuple[float, float, float], p: BodyParams, h: float):
         k1 = f(0.0, x, u, p)

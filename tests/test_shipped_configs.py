@@ -5,6 +5,7 @@ folder."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -17,7 +18,7 @@ from qst_mav import cliargs, config
 from qst_mav.cli import main
 from qst_mav.cliargs import UsageError
 from qst_mav.config import ConfigError
-from qst_mav.experiments.configfile import shipped_config
+from qst_mav.configfile import shipped_config
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -92,7 +93,7 @@ def test_absolute_paths_rewrites_only_relative_path_options(tmp_path, monkeypatc
 
 
 def test_sitl_process_reads_the_callers_relative_config(tmp_path, monkeypatch):
-    from sitl.harness import SitlProcess
+    from qst_mav.sitl.process import SitlProcess
 
     (tmp_path / "mine.toml").write_bytes(config.resolve_path("free_body").read_bytes())
     monkeypatch.chdir(tmp_path)
@@ -110,8 +111,23 @@ def wheel_venv(tmp_path_factory):
     interpreter's site-packages through a .pth file, which does not load the editable
     install's finder)."""
     root = tmp_path_factory.mktemp("wheel")
+    # Built from a copy of the tracked files: setuptools' build/ in the checkout would keep
+    # modules that have since moved, and they would ship in the wheel.
+    src = root / "src"
+    tracked = (
+        subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True)
+        .stdout.decode()
+        .split("\0")
+    )
+    for rel in filter(None, tracked):
+        dest = src / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if (REPO / rel).is_symlink():
+            dest.symlink_to(os.readlink(REPO / rel))
+        elif (REPO / rel).exists():  # deleted but not yet committed: not part of the tree
+            shutil.copy2(REPO / rel, dest)
     build = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(REPO), "-w", str(root)],
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(src), "-w", str(root)],
         capture_output=True,
         text=True,
         timeout=240,
@@ -151,13 +167,15 @@ def _run(venv: Path, cwd: Path, *args: str, timeout: float = 120.0) -> subproces
 def test_the_installed_wheel_works_from_any_folder(wheel_venv, tmp_path):
     py = wheel_venv / "bin" / "python"
     where = subprocess.run(
-        [str(py), "-c", "import qst_mav, sitl; print(qst_mav.__file__, sitl.__file__)"],
+        [str(py), "-c", "import qst_mav.sitl as s; print(s.__file__)"],
         cwd=tmp_path,
         capture_output=True,
         text=True,
         check=True,
     ).stdout
     assert str(REPO) not in where and str(wheel_venv) in where  # not the checkout
+    top = subprocess.run([str(py), "-c", "import sitl"], cwd=tmp_path, capture_output=True)
+    assert top.returncode != 0, "the wheel must not install a top-level 'sitl' package"
     r = _run(wheel_venv, tmp_path, "gains", "quanser_3dof")
     assert r.returncode == 0, r.stderr
     assert "quanser_3dof.toml" in r.stdout

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from qst_mav import encoder_model, quat
 from qst_mav.config import Config, ConfigError
 from qst_mav.encoder_model import Counts3
-from qst_mav.quat import Quat, Vec3
+from qst_mav.types import Quat, Vec3
 
 __all__ = ["Counts3", "EncoderGeometry", "GimbalRateFilter", "body_rates_from_euler_rates"]
 

@@ -1,4 +1,4 @@
-"""The ``sim`` rig: the SITL plant (``sitl.plant.Plant``) behind the rig interface, in real time.
+"""The ``sim`` rig: the SITL plant behind the rig interface, in real time.
 
 The plant is stepped at ``cfg.plant.step_s`` up to the bridge clock whenever the rig is touched,
 with the voltages last written held over those steps (what a DAC does). Encoder reads report
@@ -19,7 +19,7 @@ from qst_mav.bridge.rig import Clock, Counts3, EncoderReading, RigError, Volts4
 from qst_mav.config import Config, ConfigError
 from qst_mav.encoder_model import encoder_counts
 from qst_mav.quat import Quat
-from sitl.plant import Plant
+from qst_mav.sitl.plant import Plant
 
 
 class SimRig:
@@ -52,7 +52,7 @@ class SimRig:
         self._last_yaw: int | None = None
         self._log = None
         if log_path is not None:
-            from sitl.vehicle import GroundTruthLog
+            from qst_mav.sitl.vehicle import GroundTruthLog
 
             try:
                 self._log = GroundTruthLog(log_path)

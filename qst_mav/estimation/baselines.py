@@ -14,8 +14,8 @@ import numpy as np
 import scipy.linalg
 
 from qst_mav import quat
-from qst_mav.quat import Quat, Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
+from qst_mav.types import Quat, Vec3
 
 __all__ = ["LevantDifferentiator", "QuanserFilter", "RawDifference", "RawGyro"]
 

@@ -91,8 +91,8 @@ from qst_mav.estimation.kernels import (
 )
 from qst_mav.estimation.nominal import attitude_innovation, fold_rotation, propagate_attitude
 from qst_mav.estimation.torque_model import TorqueModel
-from qst_mav.quat import FloatArray, Quat, Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
+from qst_mav.types import FloatArray, Quat, Vec3
 
 __all__ = [
     "DIM_X",

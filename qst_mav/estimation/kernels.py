@@ -21,7 +21,7 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from qst_mav.quat import FloatArray, Vec3
+from qst_mav.types import FloatArray, Vec3
 
 __all__ = [
     "DIM_X",

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 from qst_mav import quat
-from qst_mav.quat import Quat, Vec3
+from qst_mav.types import Quat, Vec3
 
 __all__ = ["attitude_innovation", "fold_rotation", "propagate_attitude"]
 

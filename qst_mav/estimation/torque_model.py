@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from qst_mav.quat import Vec3
+from qst_mav.types import Vec3
 
 __all__ = ["TorqueModel"]
 

@@ -3,13 +3,14 @@ and sensors. No I/O and no clock: time advances only through :meth:`Plant.step`.
 
 :class:`Plant` composes the parts, each in its own module:
 
-* :mod:`sitl.plant.dynamics`: eq 6-7, ``f(t, x, u, params)`` and its RK4 step at
+* :mod:`qst_mav.sitl.plant.dynamics`: eq 6-7, ``f(t, x, u, params)`` and its RK4 step at
   ``cfg.plant.step_s`` (torque held over the step, quaternion renormalized);
-* :mod:`sitl.plant.actuators`: ``cfg.actuators.kind`` (Quanser motors, the paper's rotors,
-  ideal), fed by normalized controls through :mod:`qst_mav.allocation`, each with its lag;
-* :mod:`sitl.plant.disturbances`: constant, pulses, sinusoid, Gauss-Markov noise (d of eq 7);
-* :mod:`sitl.plant.mechanics`: the pitch and roll gimbals' inelastic hard stops;
-* :mod:`sitl.plant.sensors`: the attitude sensor (the encoders) and the gyro, with the
+* :mod:`qst_mav.sitl.plant.actuators`: ``cfg.actuators.kind`` (Quanser motors, the paper's
+  rotors, ideal), fed by normalized controls through :mod:`qst_mav.allocation`, with lags;
+* :mod:`qst_mav.sitl.plant.disturbances`: constant, pulses, sinusoid, Gauss-Markov noise (the
+  d of eq 7);
+* :mod:`qst_mav.sitl.plant.mechanics`: the pitch and roll gimbals' inelastic hard stops;
+* :mod:`qst_mav.sitl.plant.sensors`: the attitude sensor (the encoders) and the gyro, with the
   transport delay.
 
 Random streams: each random part draws from its own generator, spawned from the one the
@@ -40,13 +41,13 @@ from qst_mav.encoder_model import (
     quantize_angle,
     quantize_attitude,
 )
-from qst_mav.quat import Quat, Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
-from sitl.plant.actuators import G_M_S2, Actuators, Volts4
-from sitl.plant.disturbances import Disturbances
-from sitl.plant.dynamics import OMEGA, BodyParams, Q, State, f, rk4_step
-from sitl.plant.mechanics import HardStops
-from sitl.plant.sensors import AttitudeSensor, DelayLine, Gyro
+from qst_mav.sitl.plant.actuators import G_M_S2, Actuators, Volts4
+from qst_mav.sitl.plant.disturbances import Disturbances
+from qst_mav.sitl.plant.dynamics import OMEGA, BodyParams, Q, State, f, rk4_step
+from qst_mav.sitl.plant.mechanics import HardStops
+from qst_mav.sitl.plant.sensors import AttitudeSensor, DelayLine, Gyro
+from qst_mav.types import Quat, Vec3
 
 __all__ = [
     "G_M_S2",
@@ -268,12 +269,12 @@ class Plant:
         return self.delay.oldest() if self.delay.steps else self._x
 
     def measure_attitude(self) -> AttitudeSample:
-        """The attitude sensor (:class:`~sitl.plant.sensors.AttitudeSensor`): true q
+        """The attitude sensor (:class:`~qst_mav.sitl.plant.sensors.AttitudeSensor`): true q
         (``transport_delay_s`` old, stamped now) with noise, quantized by the encoders."""
         return self.attitude_sensor.measure(self._measured_state(), self.t_s)
 
     def measure_gyro(self) -> GyroSample:
-        """The gyro (:class:`~sitl.plant.sensors.Gyro`): true rate + bias + white noise."""
+        """The gyro (:class:`~qst_mav.sitl.plant.sensors.Gyro`): true rate + bias + white noise."""
         return self.gyro.measure(self._measured_state(), self.t_s)
 
     # ---- log ----

@@ -20,13 +20,12 @@ from collections.abc import Callable, Sequence
 
 from qst_mav.allocation import QuanserMixer, RotorMixer, from_controls
 from qst_mav.config import ActuatorConfig, actuator_torque_authority
-from qst_mav.quat import Vec3
+from qst_mav.types import Vec3, Volts4
 
 __all__ = ["G_M_S2", "Actuators", "Volts4", "lag_alpha"]
 
 G_M_S2 = 9.80665
 
-Volts4 = tuple[float, float, float, float]  # front, back, left, right
 _ZERO4: Volts4 = (0.0, 0.0, 0.0, 0.0)
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
 

@@ -12,8 +12,8 @@ import math
 import numpy as np
 
 from qst_mav.config import DisturbanceConfig
-from qst_mav.quat import Vec3
-from sitl.plant.noise import Normals
+from qst_mav.sitl.plant.noise import Normals
+from qst_mav.types import Vec3
 
 __all__ = ["Disturbances"]
 

@@ -14,7 +14,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from qst_mav.quat import Vec3
+from qst_mav.types import Vec3
 
 __all__ = ["OMEGA", "BodyParams", "Q", "State", "f", "rk4_step"]
 

@@ -13,7 +13,8 @@ from __future__ import annotations
 import math
 
 from qst_mav import quat
-from sitl.plant.dynamics import State
+from qst_mav.sitl.plant.dynamics import State
+from qst_mav.types import Quat, Vec3
 
 __all__ = ["HardStops"]
 
@@ -43,7 +44,7 @@ class HardStops:
             return x
         return self._project((qw, qx, qy, qz), (x[4], x[5], x[6]))
 
-    def _project(self, q: quat.Quat, w: quat.Vec3) -> State:
+    def _project(self, q: Quat, w: Vec3) -> State:
         roll, pitch, yaw = quat.to_euler(q)
         rolld, pitchd, yawd = quat.body_to_euler_rates(roll, pitch, w)
         cr = cp = 0

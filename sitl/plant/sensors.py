@@ -1,7 +1,7 @@
 """The plant's sensors: the attitude sensor (the rig's encoders) and the gyro.
 
 Each sensor draws from its own random stream (the plant spawns one per sensor,
-:data:`sitl.plant.STREAMS`), so a sensor's noise never depends on how often another one is
+:data:`qst_mav.sitl.plant.STREAMS`), so a sensor's noise never depends on how often another one is
 read. Both see the true state ``transport_delay_s`` old (:class:`DelayLine`), stamped now.
 """
 
@@ -15,10 +15,10 @@ import numpy as np
 from qst_mav import quat
 from qst_mav.config import SensorConfig
 from qst_mav.encoder_model import quantize_attitude
-from qst_mav.quat import Quat, Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
-from sitl.plant.dynamics import State
-from sitl.plant.noise import Normals
+from qst_mav.sitl.plant.dynamics import State
+from qst_mav.sitl.plant.noise import Normals
+from qst_mav.types import Quat, Vec3
 
 __all__ = ["AttitudeSensor", "DelayLine", "Gyro"]
 
