@@ -4,14 +4,16 @@ This module is the estimator's face (:class:`RateEstimator`, :class:`RateEstimat
 parts live beside it: the filter kernels (the covariance, its predict and gated updates) in
 :mod:`qst_mav.estimation.kernels`, the torque model in :mod:`qst_mav.estimation.torque_model`,
 the sample hygiene (ordering, gaps, NaN, outlier runs and their counters) in
-:mod:`qst_mav.estimation.hygiene`.
+:mod:`qst_mav.estimation.hygiene`, the nominal state's quaternion algebra on floats in
+:mod:`qst_mav.estimation.nominal`.
 
 Why this formulation
 --------------------
 Attitude lives on the unit quaternions, so the filter keeps a *nominal* attitude ``q_hat``
 outside the linear filter and propagates it with the quaternion kinematics of eq 6
 (``q_hat <- q_hat * exp(dtheta / 2)``, as :func:`qst_mav.quat.integrate`); the Kalman filter
-(a ``filterpy.kalman.KalmanFilter`` holding P and doing the predict ``F P F^T + Q``) carries
+(P held in a ``filterpy.kalman.KalmanFilter``, its predict ``F P F^T + Q`` and update
+filterpy's forms written out, :mod:`qst_mav.estimation.kernels`) carries
 only a small-angle error ``delta_theta`` (body frame of ``q_hat``) beside the body rate, its
 derivative and the gyro bias::
 
