@@ -396,7 +396,10 @@ def test_rig_attitude_is_quantized_to_encoder_counts():
 )
 def test_encoder_counts_round_trip(yaw, pitch, roll):
     q = attitude_from_encoder_counts(yaw, pitch, roll, 8192)
-    assert encoder_counts(q, 8192) == (yaw, pitch, roll)
+    c = encoder_counts(q, 8192)
+    # Yaw comes back within one turn: +4096 counts (+180 deg) may read as -4096, the same
+    # angle (the sim rig unwraps turns like a real incremental encoder).
+    assert ((c[0] - yaw) % 8192, c[1], c[2]) == (0, pitch, roll)
     assert quantize_attitude(q, 8192) == pytest.approx(q, abs=1e-12)
 
 
