@@ -45,21 +45,13 @@ def _flat_index(rows: list[int], cols: list[int]) -> np.ndarray:
     return np.array([r * DIM_X + c for r, c in zip(rows, cols, strict=True)], dtype=np.intp)
 
 
-# F entries rewritten every predict: the 3x3 rotation block.
-_F_ROT_IDX = _flat_index(
-    [i for i in range(3) for _ in range(3)], [j for _ in range(3) for j in range(3)]
-)
-# F entries that depend on dt alone (rewritten when dt changes): the dt and dt^2/2 diagonals.
-# (angle, rate) dt, (angle, accel) dt^2/2, (rate, accel) dt.
-_F_DT_IDX = _flat_index([0, 1, 2, 0, 1, 2, 3, 4, 5], [3, 4, 5, 6, 7, 8, 6, 7, 8])
-# The rate-rate block, written only while the torque model is on (the gyroscopic term).
+# F's entries that change are written by flat (row-major) index r * 12 + c through a
+# memoryview (ErrorCovariance.predict): nine scalar stores cost a fifth of one fancy-indexed
+# assignment from a tuple.
+# The rate-rate block, for reset_transition.
 _F_WW_IDX = _flat_index(
     [3 + i for i in range(3) for _ in range(3)], [3 + j for _ in range(3) for j in range(3)]
 )
-# The rotation block and the rate-rate block's off-diagonal entries, written together.
-_F_ROT_WW_IDX = np.concatenate(
-    [_F_ROT_IDX, _flat_index([3, 3, 4, 4, 5, 5], [4, 5, 3, 5, 3, 4])]
-).astype(np.intp)
 # Q entries: the (angle, rate, acceleration) chain of each axis, then the bias diagonal.
 _Q_CHAIN = [(i, j) for i in range(3) for j in range(3)]
 _Q_IDX = _flat_index(
@@ -120,7 +112,12 @@ def inv3(m: FloatArray) -> FloatArray:
 
 
 def gated_update(
-    P: FloatArray, z: Vec3, H: FloatArray, R: FloatArray, gate_sigma: float
+    P: FloatArray,
+    z: Vec3,
+    H: FloatArray,
+    R: FloatArray,
+    gate_sigma: float,
+    work: UpdateWork | None = None,
 ) -> tuple[list[float] | None, FloatArray, float]:
     """The Kalman update of a zero-mean error state by a 3-vector innovation z, gated.
 
@@ -131,18 +128,46 @@ def gated_update(
     d and ``dx = P H^T S^-1 z`` are summed in another order), with the short
     form ``P - K H P`` symmetrized instead of Joseph's: filterpy's update spends about 7 us
     more (copies, ``deepcopy(z)``, the Joseph products), a fifth of the whole update here.
+    With ``work`` the posterior is written into P itself (see :func:`gated_update_blocks`).
     """
     PHT = P @ H.T
-    return gated_update_blocks(P, PHT, (H @ PHT + R).tolist(), z, gate_sigma)
+    return gated_update_blocks(P, PHT, (H @ PHT + R).tolist(), z, gate_sigma, work)
+
+
+class UpdateWork:
+    """Preallocated arrays for :func:`gated_update_blocks`: ``[S^-1 | S^-1 z]`` (3 x 4), its
+    product with ``P H^T`` (12 x 4: the gain K beside dx) and ``K (P H^T)^T`` (12 x 12).
+    Writing into them with ``out=`` runs the same products as the allocating forms (the same
+    BLAS calls on the same operands, so the same numbers) without allocating three arrays
+    and slicing per update."""
+
+    __slots__ = ("G", "KA", "K", "dx", "X", "XT", "_g")
+
+    def __init__(self) -> None:
+        self.G = np.empty((3, 4))
+        self._g = memoryview(self.G.reshape(-1))  # G's buffer, for scalar stores
+        self.KA = np.empty((DIM_X, 4))
+        self.K, self.dx = self.KA[:, :3], self.KA[:, 3]
+        self.X = np.empty((DIM_X, DIM_X))
+        self.XT = self.X.T
 
 
 def gated_update_blocks(
-    P: FloatArray, PHT: FloatArray, S: list[list[float]], z: Vec3, gate_sigma: float
+    P: FloatArray,
+    PHT: FloatArray,
+    S: list[list[float]],
+    z: Vec3,
+    gate_sigma: float,
+    work: UpdateWork | None = None,
 ) -> tuple[list[float] | None, FloatArray, float]:
     """:func:`gated_update` given ``P H^T`` and ``S = H P H^T + R`` (rows of floats): for
     ``H = [I 0 0 0]`` and a diagonal R these are the slice ``P[:, :3]`` and ``P[:3, :3]``
     with R's diagonal added (the same numbers as the products with the 0/1 entries of H, for
-    a finite P), two matrix products and a 3x3 sum fewer per attitude sample."""
+    a finite P), two matrix products and a 3x3 sum fewer per attitude sample.
+
+    With ``work`` (:class:`UpdateWork`) the same numbers are computed in its arrays and the
+    posterior overwrites P (PHT may be a view of P: it is read before P is written); the
+    returned covariance is then P itself."""
     si = inv3_rows(S)
     # S^-1 z and d^2 = z^T S^-1 z on plain floats (a numpy call costs more than 3x3 here).
     z0, z1, z2 = z
@@ -154,6 +179,8 @@ def gated_update_blocks(
     d = math.sqrt(d2) if d2 >= 0.0 else math.nan
     if not d <= gate_sigma:  # also rejects NaN
         return None, P, d
+    if work is not None:
+        return _update_into(P, PHT, work, si, v0, v1, v2), P, d
     # One product gives the gain K = P H^T S^-1 and dx = K z = P H^T (S^-1 z) beside it.
     # (built flat and reshaped: a third cheaper than from nested tuples)
     KA = PHT @ np.array((*s0, v0, *s1, v1, *s2, v2)).reshape(3, 4)
@@ -161,6 +188,25 @@ def gated_update_blocks(
     Pn = M + M.T  # (M + M^T) / 2, halved in place
     Pn *= 0.5
     return KA[:, 3].tolist(), Pn, d
+
+
+def _update_into(
+    P: FloatArray, PHT: FloatArray, w: UpdateWork, si: Rows3, v0: float, v1: float, v2: float
+) -> list[float]:
+    """:func:`gated_update_blocks`' products in ``w``'s arrays, the posterior into P; dx."""
+    s0, s1, s2 = si
+    g = w._g
+    g[0], g[1], g[2], g[3] = s0[0], s0[1], s0[2], v0
+    g[4], g[5], g[6], g[7] = s1[0], s1[1], s1[2], v1
+    g[8], g[9], g[10], g[11] = s2[0], s2[1], s2[2], v2
+    np.matmul(PHT, w.G, out=w.KA)
+    dx = w.dx.tolist()
+    X = w.X
+    np.matmul(w.K, PHT.T, out=X)
+    np.subtract(P, X, out=X)  # M = P - K (P H^T)^T
+    np.add(X, w.XT, out=P)  # (M + M^T) / 2
+    P *= 0.5
+    return dx
 
 
 def _q_fill(c: list[float], qb: float) -> list[float]:
@@ -174,6 +220,8 @@ class ErrorCovariance:
     P is held in a ``filterpy.kalman.KalmanFilter`` (``.kf.P``) so filterpy's own tools (its
     ``mahalanobis``, its ``update``, as the tests use them) see the same object; the
     arithmetic is this module's. ``F`` is the transition matrix, filled in place per interval.
+    The predict and the updates write P in place (``out=``: no 12 x 12 allocation per cycle);
+    :meth:`start` and :meth:`inflate` do too, so ``.kf.P`` stays one array.
     """
 
     def __init__(self) -> None:
@@ -181,6 +229,9 @@ class ErrorCovariance:
         self.kf.x = np.zeros((DIM_X, 1))
         self.F = np.eye(DIM_X)
         self._FT = self.F.T  # a view: follows F's in-place writes
+        self._f = memoryview(self.F.reshape(-1))  # F's buffer, for scalar stores
+        self._FP = np.empty((DIM_X, DIM_X))  # F P, the predict's intermediate
+        self._work = UpdateWork()
         self._q_cache: dict[tuple[float, bool, float, float], FloatArray] = {}
         self.last_mahalanobis = math.nan  # of the last gated update, for diagnostics
         self.reset_transition()
@@ -188,20 +239,28 @@ class ErrorCovariance:
     def reset_transition(self) -> None:
         """Forget F's dt entries and the last Q; the rate-rate block back to identity."""
         self._F_dt = math.nan  # the dt whose entries F holds
-        self._q_last: tuple[float, bool, float, FloatArray] | None = None
+        self._q_last: tuple[float, bool, float, float, FloatArray] | None = None
         self.F.flat[_F_WW_IDX] = np.eye(3).ravel()
 
     @property
     def P(self) -> FloatArray:
         return self.kf.P
 
+    def _own_P(self) -> FloatArray:
+        """``.kf.P`` as a C-contiguous float64 array this object may write (a copy once if
+        something assigned another array to it)."""
+        P = self.kf.P
+        if not (P.flags.c_contiguous and P.flags.writeable and P.dtype == np.float64):
+            P = self.kf.P = np.array(P, dtype=np.float64)
+        return P
+
     def start(self, diag: tuple[float, float, float, float]) -> None:
         """P diagonal, per axis: (angle, rate, acceleration, bias) variances."""
-        P = np.zeros((DIM_X, DIM_X))
+        P = self._own_P()
+        P.fill(0.0)
         for i in range(3):
             for block, v in enumerate(diag):
                 P[3 * block + i, 3 * block + i] = v
-        self.kf.P = P
 
     # ---- predict --------------------------------------------------------------------------
 
@@ -217,64 +276,74 @@ class ErrorCovariance:
         while the torque model is on, the gyroscopic off-diagonal rate entries ``gyro_jac``
         (:meth:`TorqueModel.gyro_jacobian`). ``q_key`` is (bias walks, jerk PSD, bias random
         walk). The same ``dot(dot(F, P), F.T) + Q`` as filterpy's ``KalmanFilter.predict(F=F,
-        Q=Q)`` on the zero state, bit for bit, without its ``F x``, ``B u`` and copies."""
-        F = self.F
-        if dt != self._F_dt:
+        Q=Q)`` on the zero state, bit for bit (the same BLAS products, into preallocated
+        arrays), without its ``F x``, ``B u`` and copies."""
+        f = self._f  # F flat: entry (row, col) at row * 12 + col
+        if dt != self._F_dt:  # (0,3) (1,4) (2,5) dt, (0,6) (1,7) (2,8) dt^2/2, (3,6) ... dt
             h2 = 0.5 * dt * dt
-            F.flat[_F_DT_IDX] = (dt, dt, dt, h2, h2, h2, dt, dt, dt)
+            f[3] = f[16] = f[29] = f[42] = f[55] = f[68] = dt
+            f[6] = f[19] = f[32] = h2
             self._F_dt = dt
-        if gyro_jac is None:
-            F.flat[_F_ROT_IDX] = r
-        else:
-            F.flat[_F_ROT_WW_IDX] = r + gyro_jac
-        kf = self.kf
-        kf.P = np.dot(np.dot(F, kf.P), self._FT) + self._process_noise(dt, q_key)
+        f[0], f[1], f[2], f[12], f[13], f[14], f[24], f[25], f[26] = r  # rows 0-2, cols 0-2
+        if gyro_jac is not None:  # (3,4) (3,5) (4,3) (4,5) (5,3) (5,4)
+            f[40], f[41], f[51], f[53], f[63], f[64] = gyro_jac
+        P = self._own_P()
+        FP = self._FP
+        np.dot(self.F, P, out=FP)
+        np.dot(FP, self._FT, out=P)
+        P += self._process_noise(dt, q_key)
 
     def _process_noise(self, dt: float, q_key: tuple[bool, float, float]) -> FloatArray:
         """Q of an interval dt (12 x 12), from a small cache keyed by dt and the model."""
-        last = self._q_last
         gyro, psd, bias_rw = q_key
-        if last is not None and last[0] == dt and last[1] == gyro and last[2] == psd:
-            return last[3]  # the interval repeats (vehicle clocks tick in us or ms)
         # Keyed by dt to the nanosecond: float timestamps make 0.004 and 0.0040000000000000036.
-        key = (round(dt, 9), gyro, psd, bias_rw)
+        dt9 = round(dt, 9)
+        last = self._q_last
+        if (
+            last is not None
+            and last[0] == dt9
+            and last[1] == gyro
+            and last[2] == psd
+            and last[3] == bias_rw
+        ):
+            return last[4]  # the interval repeats (vehicle clocks tick in us or ms)
+        key = (dt9, gyro, psd, bias_rw)
         Q = self._q_cache.get(key)
         if Q is None:
             qb = bias_rw**2 * dt if gyro else 0.0
             Q = np.zeros((DIM_X, DIM_X))
-            Q.flat[_Q_IDX] = _q_fill(q_chain(key[0], psd), qb)
+            Q.flat[_Q_IDX] = _q_fill(q_chain(dt9, psd), qb)
             if len(self._q_cache) >= _Q_CACHE_SIZE:
                 self._q_cache.clear()
             self._q_cache[key] = Q
-        self._q_last = (dt, gyro, psd, Q)
+        self._q_last = (dt9, gyro, psd, bias_rw, Q)
         return Q
 
     def inflate(self, dt: float, psd: float) -> None:
         """Add the (angle, rate, acceleration) process noise of dt at jerk PSD ``psd`` to P."""
         extra = np.zeros((DIM_X, DIM_X))
         extra.flat[_Q_IDX] = _q_fill(q_chain(dt, psd), 0.0)
-        self.kf.P = self.kf.P + extra
+        self._own_P()
+        self.kf.P += extra
 
     # ---- update ---------------------------------------------------------------------------
 
     def update_attitude(self, z: Vec3, r: float, gate_sigma: float) -> list[float] | None:
         """The attitude update at the filter's time, ``H = [I 0 0 0]`` and ``R = r I``, by
         slices (:func:`gated_update_blocks`); returns dx, or None when gated out."""
-        P = self.kf.P
+        P = self._own_P()
         S = P[TH, TH].tolist()
         S[0][0] += r
         S[1][1] += r
         S[2][2] += r
-        return self._take(gated_update_blocks(P, P[:, TH], S, z, gate_sigma))
+        return self._take(gated_update_blocks(P, P[:, TH], S, z, gate_sigma, self._work))
 
     def update(
         self, z: Vec3, H: FloatArray, R: FloatArray, gate_sigma: float
     ) -> list[float] | None:
         """A general gated update (:func:`gated_update`); returns dx, or None when gated out."""
-        return self._take(gated_update(self.kf.P, z, H, R, gate_sigma))
+        return self._take(gated_update(self._own_P(), z, H, R, gate_sigma, self._work))
 
     def _take(self, got: tuple[list[float] | None, FloatArray, float]) -> list[float] | None:
         self.last_mahalanobis = got[2]
-        if got[0] is not None:
-            self.kf.P = got[1]
         return got[0]
