@@ -141,7 +141,7 @@ class UpdateWork:
     BLAS calls on the same operands, so the same numbers) without allocating three arrays
     and slicing per update."""
 
-    __slots__ = ("G", "KA", "K", "dx", "X", "XT", "_g")
+    __slots__ = ("G", "K", "KA", "X", "XT", "_g", "dx")
 
     def __init__(self) -> None:
         self.G = np.empty((3, 4))
