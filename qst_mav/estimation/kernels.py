@@ -26,6 +26,8 @@ from qst_mav.types import FloatArray, Vec3
 __all__ = [
     "DIM_X",
     "ErrorCovariance",
+    "UpdateWork",
+    "flat_view",
     "gated_update",
     "gated_update_blocks",
     "inv3",
@@ -111,6 +113,13 @@ def inv3(m: FloatArray) -> FloatArray:
     return np.array(inv3_rows(m.tolist()))
 
 
+def flat_view(a: FloatArray) -> memoryview[float]:
+    """The buffer of a C-contiguous float64 array as a flat memoryview: a scalar store into
+    it (``v[i] = x``) writes ``a.flat[i]`` without a numpy call."""
+    assert a.flags.c_contiguous and a.dtype == np.float64
+    return a.data.cast("B").cast("d")
+
+
 def gated_update(
     P: FloatArray,
     z: Vec3,
@@ -145,7 +154,7 @@ class UpdateWork:
 
     def __init__(self) -> None:
         self.G = np.empty((3, 4))
-        self._g = memoryview(self.G.reshape(-1))  # G's buffer, for scalar stores
+        self._g = flat_view(self.G)
         self.KA = np.empty((DIM_X, 4))
         self.K, self.dx = self.KA[:, :3], self.KA[:, 3]
         self.X = np.empty((DIM_X, DIM_X))
@@ -229,7 +238,7 @@ class ErrorCovariance:
         self.kf.x = np.zeros((DIM_X, 1))
         self.F = np.eye(DIM_X)
         self._FT = self.F.T  # a view: follows F's in-place writes
-        self._f = memoryview(self.F.reshape(-1))  # F's buffer, for scalar stores
+        self._f = flat_view(self.F)
         self._FP = np.empty((DIM_X, DIM_X))  # F P, the predict's intermediate
         self._work = UpdateWork()
         self._q_cache: dict[tuple[float, bool, float, float], FloatArray] = {}
