@@ -46,14 +46,18 @@ def _beyond(x: float, limit: float) -> bool:
 
 def to_controls(tau_nm: Vec3, authority_nm: Vec3) -> tuple[Vec3, tuple[bool, bool, bool]]:
     """Torques to normalized controls in -1..1, with a per-axis saturation flag."""
-    out = []
-    sat = []
-    for t, a in zip(tau_nm, authority_nm, strict=True):
-        c = t / a
-        s = c > 1.0 or c < -1.0
-        out.append(1.0 if c > 1.0 else -1.0 if c < -1.0 else c)
-        sat.append(s)
-    return (out[0], out[1], out[2]), (sat[0], sat[1], sat[2])
+    t0, t1, t2 = tau_nm  # unrolled: once per control cycle
+    a0, a1, a2 = authority_nm
+    c0, c1, c2 = t0 / a0, t1 / a1, t2 / a2
+    s0, s1, s2 = c0 > 1.0 or c0 < -1.0, c1 > 1.0 or c1 < -1.0, c2 > 1.0 or c2 < -1.0
+    return (
+        (
+            1.0 if c0 > 1.0 else -1.0 if c0 < -1.0 else c0,
+            1.0 if c1 > 1.0 else -1.0 if c1 < -1.0 else c1,
+            1.0 if c2 > 1.0 else -1.0 if c2 < -1.0 else c2,
+        ),
+        (s0, s1, s2),
+    )
 
 
 def from_controls(controls: Vec3, authority_nm: Vec3) -> Vec3:
@@ -98,11 +102,16 @@ class QuanserMixer:
         return (lk * (vl - vr), lk * (vf - vb), self.kt * (vl + vr - vf - vb))
 
     def allocate(self, tau_nm: Vec3) -> Allocation:
+        """:meth:`voltages` with the torque they make (the forward model)."""
+        v, sat = self.voltages(tau_nm)
+        return Allocation(v, self.torques(v), sat)
+
+    def voltages(self, tau_nm: Vec3) -> tuple[Volts4, bool]:
         """Torques to voltages (front, back, left, right): roll/pitch, then yaw, then bias.
 
         ``V_f,b = c_fb +/- a_p``, ``V_l,r = c_lr +/- a_r`` with ``a = tau / (2 L Kf)`` and
         ``c_lr - c_fb = tau_yaw / (2 Kt)``; the mean of c_lr and c_fb is the bias if the limits
-        allow it (see the module docstring).
+        allow it (see the module docstring). Returns the voltages and whether a limit cut in.
         """
         vmax = self.vmax
         a_r = self._rp_gain * tau_nm[0]
@@ -118,8 +127,7 @@ class QuanserMixer:
         if abs(y) > m_lr + m_fb:
             y, sat = math.copysign(m_lr + m_fb, y), sat or _beyond(y, m_lr + m_fb)
         c_lr, c_fb = _common_modes(y, -m_lr, m_lr, -m_fb, m_fb, self.bias)
-        v = (c_fb + a_p, c_fb - a_p, c_lr + a_r, c_lr - a_r)
-        return Allocation(v, self.torques(v), sat)
+        return (c_fb + a_p, c_fb - a_p, c_lr + a_r, c_lr - a_r), sat
 
     def clip(self, v: Volts4) -> Volts4:
         """The amplifier's output limit applied to each motor."""

@@ -68,5 +68,12 @@ def quantize_angle(angle_rad: float, counts_per_rev: int) -> float:
 
 
 def quantize_attitude(q: Quat, counts_per_rev: int) -> Quat:
-    """q as the rig's encoders see it: each ZYX gimbal angle rounded to one count."""
-    return attitude_from_encoder_counts(*encoder_counts(q, counts_per_rev), counts_per_rev)
+    """q as the rig's encoders see it: each ZYX gimbal angle rounded to one count.
+
+    ``attitude_from_encoder_counts(*encoder_counts(q, n), n)`` with the count and angle steps
+    written out (the SITL's encoders run it on every attitude sample), the same arithmetic:
+    bit-identical (tests/test_plant.py)."""
+    roll, pitch, yaw = quat.to_euler(q)
+    k = counts_per_rev / (2.0 * math.pi)
+    r = 2.0 * math.pi / counts_per_rev
+    return quat.from_euler(round(roll * k) * r, round(pitch * k) * r, round(yaw * k) * r)

@@ -288,10 +288,13 @@ class ControlPipeline:
             | (4 if (asat[2] or csat[2]) else 0)
         )
         tau_cmd = from_controls(controls, self.authority_nm)
-        res = CycleResult(controls, tau, status, est, ref, tau_cmd, mask, rejected=flag)
+        res = CycleResult(controls, tau, status, est, ref, tau_cmd, mask, flag)
         self._last = res
-        if self._command_torque is not None:
-            self._feed_estimator_torque(tau_cmd, t)
+        command_torque = self._command_torque
+        if command_torque is not None:  # _feed_estimator_torque, inline (every cycle)
+            command_torque(tau_cmd, t)
+            self._commanding = True
+            self._off_pending = False
         return res
 
     def _feed_estimator_torque(self, tau_nm: Vec3, t_s: float) -> None:

@@ -403,6 +403,16 @@ def test_encoder_counts_round_trip(yaw, pitch, roll):
     assert quantize_attitude(q, 8192) == pytest.approx(q, abs=1e-12)
 
 
+@given(
+    st.tuples(*[st.floats(-1.0, 1.0)] * 4).filter(lambda q: sum(v * v for v in q) > 1e-6),
+    st.sampled_from([8192, 4096, 1000]),
+)
+def test_quantize_attitude_is_the_composition_bit_for_bit(q, n):
+    """The written-out quantize_attitude is the encoder round trip it stands for."""
+    composed = attitude_from_encoder_counts(*encoder_counts(q, n), n)
+    assert quantize_attitude(q, n) == composed
+
+
 @given(st.floats(-10.0, 10.0), st.sampled_from([8192, 4096, 1000]))
 def test_quantize_angle_is_the_nearest_count(angle, n):
     res = 2.0 * math.pi / n
@@ -456,7 +466,8 @@ def test_rk4_step_is_the_generic_rk4_of_f_bit_for_bit() -> None:
 
     rng = np.random.default_rng(3)
     p = BodyParams(0.0552, 0.0552, 0.110)
-    for _ in range(500):
-        x = tuple(rng.standard_normal(7).tolist())
+    for i in range(600):
+        x = tuple((rng.standard_normal(7) * 10.0 ** rng.uniform(-6, 2)).tolist())
         u = tuple(rng.standard_normal(3).tolist())
-        assert rk4_step(0.0, x, u, p, 1e-3) == generic(x, u, p, 1e-3)  # type: ignore[arg-type]
+        h = (1e-3, 2.5e-4, 0.004, 0.0037)[i % 4]
+        assert rk4_step(0.0, x, u, p, h) == generic(x, u, p, h)  # type: ignore[arg-type]

@@ -78,12 +78,15 @@ class Hold:
     """Hold one attitude: omega_d = omegadot_d = 0."""
 
     q: Quat = quat.IDENTITY
+    # The one sample, made once (a RefSample is immutable; sample() runs every cycle).
+    _ref: RefSample = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "q", _unit(self.q, "Hold"))
+        object.__setattr__(self, "_ref", RefSample(self.q, ZERO3, ZERO3))
 
     def sample(self, t_s: float) -> RefSample:
-        return RefSample(self.q, ZERO3, ZERO3)
+        return self._ref
 
 
 @dataclass(frozen=True, slots=True)

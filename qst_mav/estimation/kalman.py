@@ -121,6 +121,7 @@ WARMUP_SAMPLES = 5
 MANEUVER_BOOST = 1000.0
 
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
+_AO = "attitude-only"
 
 
 @dataclass(frozen=True, slots=True)
@@ -361,7 +362,7 @@ class RateEstimator:
     @property
     def active_mode(self) -> str:
         """``"gyro"`` or ``"attitude-only"``: what the filter fuses now."""
-        return "gyro" if self._gyro_active() else "attitude-only"
+        return "gyro" if self._gyro_active() else _AO
 
     @property
     def estimate(self) -> RateEstimate:
@@ -650,6 +651,11 @@ class RateEstimator:
             and self._t - self._t_att_ok <= hyg.max_gap_s
             and _finite3(self._w)
         )
+        if init:
+            mode = self.settings.mode  # active_mode, inline (once per sample)
+            active = "gyro" if mode == "gyro" or (mode == "auto" and self._gyro_seen) else _AO
+        else:
+            active = "none"
         # Positional: a frozen dataclass's keyword construction costs a third more here.
         return RateEstimate(
             self._t if init else math.nan,
@@ -658,7 +664,7 @@ class RateEstimator:
             self._accel_total(),
             self._bias,
             healthy,
-            self.active_mode if init else "none",
+            active,
             hyg.rejected_duplicate,
             hyg.rejected_backwards,
             hyg.rejected_outlier,

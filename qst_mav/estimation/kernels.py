@@ -236,6 +236,7 @@ class ErrorCovariance:
     def __init__(self) -> None:
         self.kf = KalmanFilter(dim_x=DIM_X, dim_z=3)
         self.kf.x = np.zeros((DIM_X, 1))
+        self._P = self.kf.P = np.array(self.kf.P, dtype=np.float64, order="C")  # eye, as filterpy
         self.F = np.eye(DIM_X)
         self._FT = self.F.T  # a view: follows F's in-place writes
         self._f = flat_view(self.F)
@@ -248,7 +249,7 @@ class ErrorCovariance:
     def reset_transition(self) -> None:
         """Forget F's dt entries and the last Q; the rate-rate block back to identity."""
         self._F_dt = math.nan  # the dt whose entries F holds
-        self._q_last: tuple[float, bool, float, float, FloatArray] | None = None
+        self._q_last: tuple[float, bool, float, FloatArray] | None = None
         self.F.flat[_F_WW_IDX] = np.eye(3).ravel()
 
     @property
@@ -256,11 +257,11 @@ class ErrorCovariance:
         return self.kf.P
 
     def _own_P(self) -> FloatArray:
-        """``.kf.P`` as a C-contiguous float64 array this object may write (a copy once if
-        something assigned another array to it)."""
+        """``.kf.P``, the array this object writes in place (a C-contiguous float64 copy,
+        once, if something assigned another array to ``.kf.P``)."""
         P = self.kf.P
-        if not (P.flags.c_contiguous and P.flags.writeable and P.dtype == np.float64):
-            P = self.kf.P = np.array(P, dtype=np.float64)
+        if P is not self._P:
+            P = self._P = self.kf.P = np.array(P, dtype=np.float64, order="C")
         return P
 
     def start(self, diag: tuple[float, float, float, float]) -> None:
@@ -304,18 +305,12 @@ class ErrorCovariance:
 
     def _process_noise(self, dt: float, q_key: tuple[bool, float, float]) -> FloatArray:
         """Q of an interval dt (12 x 12), from a small cache keyed by dt and the model."""
+        last = self._q_last
         gyro, psd, bias_rw = q_key
+        if last is not None and last[0] == dt and last[1] == gyro and last[2] == psd:
+            return last[3]  # the interval repeats (vehicle clocks tick in us or ms)
         # Keyed by dt to the nanosecond: float timestamps make 0.004 and 0.0040000000000000036.
         dt9 = round(dt, 9)
-        last = self._q_last
-        if (
-            last is not None
-            and last[0] == dt9
-            and last[1] == gyro
-            and last[2] == psd
-            and last[3] == bias_rw
-        ):
-            return last[4]  # the interval repeats (vehicle clocks tick in us or ms)
         key = (dt9, gyro, psd, bias_rw)
         Q = self._q_cache.get(key)
         if Q is None:
@@ -325,7 +320,7 @@ class ErrorCovariance:
             if len(self._q_cache) >= _Q_CACHE_SIZE:
                 self._q_cache.clear()
             self._q_cache[key] = Q
-        self._q_last = (dt9, gyro, psd, bias_rw, Q)
+        self._q_last = (dt, gyro, psd, Q)
         return Q
 
     def inflate(self, dt: float, psd: float) -> None:

@@ -19,10 +19,6 @@ __all__ = ["TorqueModel"]
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
 
-def _finite3(v: Vec3) -> bool:
-    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
-
-
 class TorqueModel:
     """Commanded torque -> lagged torque -> angular acceleration (eq 7, eq 16).
 
@@ -51,17 +47,19 @@ class TorqueModel:
         it); ValueError without an inertia or on a non-finite torque."""
         if self.inertia_kg_m2 is None:
             raise ValueError("command_torque needs the estimator's inertia_kg_m2")
-        t = float(tau_nm[0]), float(tau_nm[1]), float(tau_nm[2])
-        if not _finite3(t):
+        t0, t1, t2 = float(tau_nm[0]), float(tau_nm[1]), float(tau_nm[2])
+        if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
             raise ValueError(f"commanded torque {tau_nm!r} is not finite")
         lim = self.limit_nm
-        if lim is not None:
-            t = (
-                max(-lim[0], min(lim[0], t[0])),
-                max(-lim[1], min(lim[1], t[1])),
-                max(-lim[2], min(lim[2], t[2])),
-            )
-        return t
+        if lim is None:
+            return (t0, t1, t2)
+        # max(-l, min(l, t)) for a finite t, without the calls (once per control cycle)
+        l0, l1, l2 = lim
+        return (
+            l0 if t0 > l0 else -l0 if t0 < -l0 else t0,
+            l1 if t1 > l1 else -l1 if t1 < -l1 else t1,
+            l2 if t2 > l2 else -l2 if t2 < -l2 else t2,
+        )
 
     def accel(self, w: Vec3, tau: Vec3) -> Vec3:
         """Euler's equation (eq 7) without the disturbance: ``J^-1 (tau - omega x J omega)``."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 
-from qst_mav.allocation import QuanserMixer, RotorMixer, from_controls
+from qst_mav.allocation import QuanserMixer, RotorMixer
 from qst_mav.config import ActuatorConfig, actuator_torque_authority
 from qst_mav.types import Vec3, Volts4
 
@@ -67,30 +67,34 @@ class Actuators:
         """
         if len(c) < 3:
             raise ValueError(f"need three controls (roll, pitch, yaw), got {len(c)}")
-        c3 = (float(c[0]), float(c[1]), float(c[2]))
-        for v in c3:
-            if not (-1.0 <= v <= 1.0):  # also false for NaN
-                raise ValueError(f"control {v!r} is not a number in -1..1")
-        self.command_torque(from_controls(c3, self.authority_nm))
+        c0, c1, c2 = float(c[0]), float(c[1]), float(c[2])
+        if not (-1.0 <= c0 <= 1.0 and -1.0 <= c1 <= 1.0 and -1.0 <= c2 <= 1.0):  # NaN too
+            bad = next(v for v in (c0, c1, c2) if not -1.0 <= v <= 1.0)
+            raise ValueError(f"control {bad!r} is not a number in -1..1")
+        a = self.authority_nm  # from_controls, written out (one call per control cycle)
+        self._command(c0 * a[0], c1 * a[1], c2 * a[2])
 
     def command_torque(self, tau_nm: Vec3) -> None:
         """Body torque demand (N m), through the mixer and its limits."""
-        t3 = (float(tau_nm[0]), float(tau_nm[1]), float(tau_nm[2]))
-        if not all(math.isfinite(v) for v in t3):
-            raise ValueError(f"torque {tau_nm!r} is not finite")
-        if self._quanser is not None:
-            alloc = self._quanser.allocate(t3)
-            self._cmd4 = alloc.commands
-            self.voltages_v = alloc.commands
-            self.commanded_nm = alloc.achieved_nm
+        self._command(float(tau_nm[0]), float(tau_nm[1]), float(tau_nm[2]))
+
+    def _command(self, t0: float, t1: float, t2: float) -> None:
+        if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
+            raise ValueError(f"torque {(t0, t1, t2)!r} is not finite")
+        q = self._quanser
+        if q is not None:
+            v = q.voltages((t0, t1, t2))[0]
+            self._cmd4 = v
+            self.voltages_v = v
+            self.commanded_nm = q.torques(v)
         elif self._rotor is not None:
-            self._command_rotors(t3)
+            self._command_rotors((t0, t1, t2))
         else:
             lim = self.authority_nm
             self.commanded_nm = (
-                max(-lim[0], min(lim[0], t3[0])),
-                max(-lim[1], min(lim[1], t3[1])),
-                max(-lim[2], min(lim[2], t3[2])),
+                max(-lim[0], min(lim[0], t0)),
+                max(-lim[1], min(lim[1], t1)),
+                max(-lim[2], min(lim[2], t2)),
             )
 
     def _command_rotors(self, t3: Vec3) -> None:
@@ -151,11 +155,18 @@ class Actuators:
         return self._act4
 
     def _step_quanser(self) -> Vec3:
-        # QuanserMixer.torques written out (the plant's hot path): the same arithmetic.
-        vf, vb, vl, vr = self._lag4()
+        # _lag4 and QuanserMixer.torques written out (the plant's hot path, every step): the
+        # same arithmetic.
+        a = self._alpha
+        s, c = self._act4, self._cmd4
+        vf = s[0] + a * (c[0] - s[0])
+        vb = s[1] + a * (c[1] - s[1])
+        vl = s[2] + a * (c[2] - s[2])
+        vr = s[3] + a * (c[3] - s[3])
+        self._act4 = (vf, vb, vl, vr)
         lk, kt = self._lk, self._kt
-        self.produced_nm = (lk * (vl - vr), lk * (vf - vb), kt * (vl + vr - vf - vb))
-        return self.produced_nm
+        tau = self.produced_nm = (lk * (vl - vr), lk * (vf - vb), kt * (vl + vr - vf - vb))
+        return tau
 
     def _step_rotor(self) -> Vec3:
         assert self._rotor is not None

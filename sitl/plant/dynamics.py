@@ -57,54 +57,60 @@ def rk4_step(t: float, x: State, u: Vec3, p: BodyParams, h: float) -> State:
     """One classical RK4 step of :func:`f` with u held, then the quaternion renormalized.
 
     The four stages are :func:`f` written out inline on plain floats (the plant's hot path:
-    no stage tuples, no calls); the arithmetic is the same, term for term, so the result is
-    bit-identical to the generic form (``tests/test_plant.py``). t is unused (f is autonomous).
+    no stage tuples, no calls), bit-identical to the generic form (``tests/test_plant.py``).
+    The quaternion rates are kept at twice their value (``A = 2 a``, without f's ``0.5 *``)
+    and the halving moved into the step sizes (``h/4`` for ``h/2 a``, ``h/12`` for ``h/6``):
+    a factor of two is exact in binary floating point and commutes with every rounding (away
+    from subnormals), so ``(h/2) (0.5 A)`` and ``(h/4) A`` are the same number, and so are
+    the weighted sums. t is unused (f is autonomous).
     """
     hh = 0.5 * h
+    hq = 0.5 * hh  # (h/2) * 0.5
     h6 = h / 6.0
+    h12 = 0.5 * h6  # (h/6) * 0.5
     jx, jy, jz = p.jx, p.jy, p.jz
     cx, cy, cz = jz - jy, jx - jz, jy - jx
     u0, u1, u2 = u
     x0, x1, x2, x3, x4, x5, x6 = x
-    # Stage a: f at x.
-    a0 = 0.5 * (-x1 * x4 - x2 * x5 - x3 * x6)
-    a1 = 0.5 * (x0 * x4 - x3 * x5 + x2 * x6)
-    a2 = 0.5 * (x3 * x4 + x0 * x5 - x1 * x6)
-    a3 = 0.5 * (-x2 * x4 + x1 * x5 + x0 * x6)
+    # Stage a: f at x (quaternion part doubled).
+    a0 = -x1 * x4 - x2 * x5 - x3 * x6
+    a1 = x0 * x4 - x3 * x5 + x2 * x6
+    a2 = x3 * x4 + x0 * x5 - x1 * x6
+    a3 = -x2 * x4 + x1 * x5 + x0 * x6
     a4 = (u0 - cx * x5 * x6) / jx
     a5 = (u1 - cy * x6 * x4) / jy
     a6 = (u2 - cz * x4 * x5) / jz
     # Stage b: f at x + h/2 a.
-    s0, s1, s2, s3 = x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3
+    s0, s1, s2, s3 = x0 + hq * a0, x1 + hq * a1, x2 + hq * a2, x3 + hq * a3
     s4, s5, s6 = x4 + hh * a4, x5 + hh * a5, x6 + hh * a6
-    b0 = 0.5 * (-s1 * s4 - s2 * s5 - s3 * s6)
-    b1 = 0.5 * (s0 * s4 - s3 * s5 + s2 * s6)
-    b2 = 0.5 * (s3 * s4 + s0 * s5 - s1 * s6)
-    b3 = 0.5 * (-s2 * s4 + s1 * s5 + s0 * s6)
+    b0 = -s1 * s4 - s2 * s5 - s3 * s6
+    b1 = s0 * s4 - s3 * s5 + s2 * s6
+    b2 = s3 * s4 + s0 * s5 - s1 * s6
+    b3 = -s2 * s4 + s1 * s5 + s0 * s6
     b4 = (u0 - cx * s5 * s6) / jx
     b5 = (u1 - cy * s6 * s4) / jy
     b6 = (u2 - cz * s4 * s5) / jz
     # Stage c: f at x + h/2 b.
-    s0, s1, s2, s3 = x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3
+    s0, s1, s2, s3 = x0 + hq * b0, x1 + hq * b1, x2 + hq * b2, x3 + hq * b3
     s4, s5, s6 = x4 + hh * b4, x5 + hh * b5, x6 + hh * b6
-    c0 = 0.5 * (-s1 * s4 - s2 * s5 - s3 * s6)
-    c1 = 0.5 * (s0 * s4 - s3 * s5 + s2 * s6)
-    c2 = 0.5 * (s3 * s4 + s0 * s5 - s1 * s6)
-    c3 = 0.5 * (-s2 * s4 + s1 * s5 + s0 * s6)
+    c0 = -s1 * s4 - s2 * s5 - s3 * s6
+    c1 = s0 * s4 - s3 * s5 + s2 * s6
+    c2 = s3 * s4 + s0 * s5 - s1 * s6
+    c3 = -s2 * s4 + s1 * s5 + s0 * s6
     c4 = (u0 - cx * s5 * s6) / jx
     c5 = (u1 - cy * s6 * s4) / jy
     c6 = (u2 - cz * s4 * s5) / jz
     # Stage d: f at x + h c.
-    s0, s1, s2, s3 = x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3
+    s0, s1, s2, s3 = x0 + hh * c0, x1 + hh * c1, x2 + hh * c2, x3 + hh * c3
     s4, s5, s6 = x4 + h * c4, x5 + h * c5, x6 + h * c6
-    d0 = 0.5 * (-s1 * s4 - s2 * s5 - s3 * s6)
-    d1 = 0.5 * (s0 * s4 - s3 * s5 + s2 * s6)
-    d2 = 0.5 * (s3 * s4 + s0 * s5 - s1 * s6)
-    d3 = 0.5 * (-s2 * s4 + s1 * s5 + s0 * s6)
-    y0 = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
-    y1 = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
-    y2 = x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
-    y3 = x3 + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
+    d0 = -s1 * s4 - s2 * s5 - s3 * s6
+    d1 = s0 * s4 - s3 * s5 + s2 * s6
+    d2 = s3 * s4 + s0 * s5 - s1 * s6
+    d3 = -s2 * s4 + s1 * s5 + s0 * s6
+    y0 = x0 + h12 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+    y1 = x1 + h12 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+    y2 = x2 + h12 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+    y3 = x3 + h12 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
     n = 1.0 / math.sqrt(y0 * y0 + y1 * y1 + y2 * y2 + y3 * y3)
     z4 = x4 + h6 * (a4 + 2.0 * b4 + 2.0 * c4 + (u0 - cx * s5 * s6) / jx)
     z5 = x5 + h6 * (a5 + 2.0 * b5 + 2.0 * c5 + (u1 - cy * s6 * s4) / jy)
