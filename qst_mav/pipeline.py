@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 from qst_mav.allocation import from_controls, to_controls
 from qst_mav.control.interface import AttitudeController as Controller
 from qst_mav.quat import Vec3
+from qst_mav.records import fast_init
 from qst_mav.samples import AttitudeSample, GyroSample
 
 if TYPE_CHECKING:
@@ -70,6 +71,7 @@ class Reference(Protocol):
     def sample(self, t_s: float) -> RefSample: ...
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class CycleResult:
     """One cycle's outcome.

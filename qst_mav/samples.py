@@ -9,8 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from qst_mav.quat import Quat, Vec3
+from qst_mav.records import fast_init
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class AttitudeSample:
     """One ATTITUDE_QUATERNION: ``q_ned_frd`` (w, x, y, z) at vehicle time ``t_s``."""
@@ -19,6 +21,7 @@ class AttitudeSample:
     q: Quat
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class GyroSample:
     """One HIGHRES_IMU gyro reading (body FRD, rad/s) at vehicle time ``t_s``."""

@@ -23,10 +23,12 @@ from typing import Protocol
 
 from qst_mav.control.reference import RefSample
 from qst_mav.quat import Quat, Vec3
+from qst_mav.records import fast_init
 
 Bool3 = tuple[bool, bool, bool]
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ControlStatus:
     """Read-only internals of one update.

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Protocol
 
 from qst_mav import quat
 from qst_mav.quat import Quat, Vec3
+from qst_mav.records import fast_init
 
 if TYPE_CHECKING:
     from qst_mav.config import Config
@@ -48,6 +49,7 @@ ZERO3: Vec3 = (0.0, 0.0, 0.0)
 AXES = ("roll", "pitch", "yaw")
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class RefSample:
     """Desired attitude, body rates (rad/s) and body accelerations (rad/s^2), desired frame."""

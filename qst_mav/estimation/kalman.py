@@ -93,6 +93,7 @@ from qst_mav.estimation.kernels import (
 )
 from qst_mav.estimation.nominal import attitude_innovation, fold_rotation, propagate_attitude
 from qst_mav.estimation.torque_model import TorqueModel
+from qst_mav.records import fast_init
 from qst_mav.samples import AttitudeSample, GyroSample
 from qst_mav.types import FloatArray, Quat, Vec3
 
@@ -124,6 +125,7 @@ _ZERO3: Vec3 = (0.0, 0.0, 0.0)
 _AO = "attitude-only"
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class RateEstimate:
     """The estimator's output after one sample (body FRD, SI).

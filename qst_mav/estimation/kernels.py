@@ -236,7 +236,7 @@ class ErrorCovariance:
     def __init__(self) -> None:
         self.kf = KalmanFilter(dim_x=DIM_X, dim_z=3)
         self.kf.x = np.zeros((DIM_X, 1))
-        self._P = self.kf.P = np.array(self.kf.P, dtype=np.float64, order="C")  # eye, as filterpy
+        self._adopt(np.array(self.kf.P, dtype=np.float64, order="C"))  # filterpy's eye
         self.F = np.eye(DIM_X)
         self._FT = self.F.T  # a view: follows F's in-place writes
         self._f = flat_view(self.F)
@@ -261,8 +261,15 @@ class ErrorCovariance:
         once, if something assigned another array to ``.kf.P``)."""
         P = self.kf.P
         if P is not self._P:
-            P = self._P = self.kf.P = np.array(P, dtype=np.float64, order="C")
+            self._adopt(np.array(P, dtype=np.float64, order="C"))
+            P = self._P
         return P
+
+    def _adopt(self, P: FloatArray) -> None:
+        """Make P the array held, with the views the attitude update reads."""
+        self._P = self.kf.P = P
+        self._p = flat_view(P)  # P's entries as floats, without a numpy call
+        self._PHT = P[:, TH]  # P H^T for H = [I 0 0 0]: a view, follows P's writes
 
     def start(self, diag: tuple[float, float, float, float]) -> None:
         """P diagonal, per axis: (angle, rate, acceleration, bias) variances."""
@@ -336,11 +343,13 @@ class ErrorCovariance:
         """The attitude update at the filter's time, ``H = [I 0 0 0]`` and ``R = r I``, by
         slices (:func:`gated_update_blocks`); returns dx, or None when gated out."""
         P = self._own_P()
-        S = P[TH, TH].tolist()
-        S[0][0] += r
-        S[1][1] += r
-        S[2][2] += r
-        return self._take(gated_update_blocks(P, P[:, TH], S, z, gate_sigma, self._work))
+        p = self._p  # S = H P H^T + R = P[:3, :3] + r I, read entry by entry (flat: r * 12 + c)
+        S = [
+            [p[0] + r, p[1], p[2]],
+            [p[12], p[13] + r, p[14]],
+            [p[24], p[25], p[26] + r],
+        ]
+        return self._take(gated_update_blocks(P, self._PHT, S, z, gate_sigma, self._work))
 
     def update(
         self, z: Vec3, H: FloatArray, R: FloatArray, gate_sigma: float
