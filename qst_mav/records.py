@@ -48,5 +48,5 @@ def fast_init(cls: type[T]) -> type[T]:
     init.__qualname__ = f"{cls.__qualname__}.__init__"
     init.__module__ = cls.__module__
     init.__doc__ = f"Store the fields of {cls.__name__} (see :func:`qst_mav.records.fast_init`)."
-    cls.__init__ = init  # type: ignore[misc]
+    setattr(cls, "__init__", init)  # noqa: B010 - a class attribute, not an instance one
     return cls
