@@ -481,11 +481,12 @@ class RateEstimator:
 
     def _fold(self, dx: list[float]) -> None:
         """The error-state reset: fold an accepted correction into the nominal state."""
-        self._q = fold_rotation(self._q, dx[0], dx[1], dx[2])
+        d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11 = dx
+        self._q = fold_rotation(self._q, d0, d1, d2)
         w, a, b = self._w, self._a, self._bias
-        self._w = (w[0] + dx[3], w[1] + dx[4], w[2] + dx[5])
-        self._a = (a[0] + dx[6], a[1] + dx[7], a[2] + dx[8])
-        self._bias = (b[0] + dx[9], b[1] + dx[10], b[2] + dx[11])
+        self._w = (w[0] + d3, w[1] + d4, w[2] + d5)
+        self._a = (a[0] + d6, a[1] + d7, a[2] + d8)
+        self._bias = (b[0] + d9, b[1] + d10, b[2] + d11)
 
     def _correct_attitude(self, q_m: Quat, tau: float) -> bool:
         """One gated attitude update; at the filter's time (tau 0) by slices of P."""
