@@ -159,10 +159,8 @@ class Vehicle:
         self._sim_anchor = 0.0
         self._wall_anchor = clock()
         self.core.on_disarmed = self._on_disarmed  # type: ignore[method-assign]
-        if armed:  # --armed: the operator's choice, before any sample; no pre-arm checks
-            self.core.armed = True
-            self.core.offboard.on_arm(plant.t_s)
-            plant.command_controls((0.0, 0.0, 0.0))
+        if armed:
+            self.core.arm_at_start()
 
     @property
     def armed(self) -> bool:

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink
 
 from qst_mav.config import Config
 from qst_mav.experiments import wire
@@ -26,6 +27,8 @@ from qst_mav.experiments.netem import Link, LinkModel
 from qst_mav.experiments.trace import Trace
 from qst_mav.pipeline import GATE_REASONS, ControlPipeline, CycleResult
 from qst_mav.quat import Quat, Vec3
+from qst_mav.samples import AttitudeSample, GyroSample
+from qst_mav.vehicle.plant_vehicle import PlantVehicle
 
 if TYPE_CHECKING:
     from qst_mav.experiments.runner import RunRequest
@@ -41,47 +44,6 @@ class RunResult:
     trace: Trace
     rejected: dict[str, int]
     first_rejected_t_s: float | None
-
-
-class _Streams:
-    """The SITL's schedule of sensor messages on vehicle time (``sitl.vehicle``): HIGHRES_IMU,
-    ATTITUDE_QUATERNION and ATTITUDE in that order within a step, each due every interval,
-    with the rates the daemon asks for (``link.*_rate_hz``; IMU 0 = the vehicle's default)."""
-
-    def __init__(self, cfg: Config, step_s: float) -> None:
-        sc, lc = cfg.sensors, cfg.link
-        self.gyro = sc.gyro
-        self.eps = 0.5 * step_s
-        self.attitude_s = max(1.0 / lc.attitude_rate_hz, step_s)
-        imu_hz = lc.imu_rate_hz if lc.imu_rate_hz > 0 else sc.imu_rate_hz
-        self.imu_s = max(1.0 / imu_hz, step_s) if sc.gyro else None
-        self.att_msg_s = max(1.0 / sc.attitude_rate_hz, 0.02)
-        self._next = [0.0, 0.0, 0.0]
-        self._soonest = 0.0  # the earliest next time of a stream that runs
-        self._none = (False, False, False)
-
-    def _due(self, i: int, interval: float | None, t: float) -> bool:
-        nxt = self._next[i]
-        if interval is None or t + self.eps < nxt:
-            return False
-        nxt += interval
-        if nxt <= t + self.eps:
-            nxt = t + interval
-        self._next[i] = nxt
-        return True
-
-    def due(self, t: float) -> tuple[bool, bool, bool]:
-        """Which of (HIGHRES_IMU, ATTITUDE_QUATERNION, ATTITUDE) go out at time t."""
-        if t + self.eps < self._soonest:  # most plant steps: nothing is due
-            return self._none
-        out = (
-            self._due(0, self.imu_s, t),
-            self._due(1, self.attitude_s, t),
-            self._due(2, self.att_msg_s, t),
-        )
-        nxt = self._next
-        self._soonest = min(nxt[1], nxt[2]) if self.imu_s is None else min(nxt)
-        return out
 
 
 def with_controller(cfg: Config, controller: str) -> Config:
@@ -188,18 +150,6 @@ def _companion(pipeline: ControlPipeline, rec: _Recorder, sample: Any, truth: An
     return wire.controls(res.controls)
 
 
-def _deliver(net: Link, plant: Plant, pipeline: ControlPipeline, rec: _Recorder) -> None:
-    """What the link delivers by now, both ways: telemetry to the companion (whose answers go
-    back up), then commands to the vehicle."""
-    t, eps = plant.t_s, 0.5 * plant.step_s
-    for sample, truth in net.down.receive(t, eps):
-        c = _companion(pipeline, rec, sample, truth)
-        if c is not None:
-            net.up.send(t, c)
-    for c in net.up.receive(t, eps):
-        plant.command_controls(c)
-
-
 def _truth(plant: Plant) -> _Truth:
     return (
         plant.q,
@@ -210,38 +160,92 @@ def _truth(plant: Plant) -> _Truth:
     )
 
 
-def _vehicle(
-    plant: Plant, streams: _Streams, pipeline: ControlPipeline, rec: _Recorder, net: Link | None
-) -> bool:
-    """The messages of one plant step, in the SITL's order; True when an attitude sample went
-    out (one control cycle). Without a link the companion answers at once."""
-    imu_due, att_due, att_msg_due = streams.due(plant.t_s)
-    gyro = streams.gyro
-    if imu_due:
-        g = wire.gyro(plant.measure_gyro())
-        if net is None:
-            pipeline.on_gyro(g)
-        else:
-            net.down.send(plant.t_s, (g, None))
-    if att_due:
-        # The vehicle's side: ground truth now, then what its sensors report.
-        truth = _truth(plant)
-        sample = wire.attitude(plant.measure_attitude())
-        if gyro and not imu_due:
-            plant.measure_gyro()  # ATTITUDE_QUATERNION's rate fields draw one too
-        if net is None:
+class _Wire:
+    """Both ends of the link in one process: the vehicle's messages as objects (never packed),
+    turned into the samples the daemon decodes from them (:mod:`.wire`'s roundings), and the
+    companion's answers as the SET_ACTUATOR_CONTROL_TARGET the daemon would send."""
+
+    def __init__(self, plant: Plant) -> None:
+        self.plant = plant
+        self.down: list[tuple[Any, _Truth | None]] = []  # (sample, truth at an attitude)
+        self.mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def send(self, msg: Any, droppable: bool) -> None:
+        """The vehicle's ``send``: keep the samples, drop the rest (heartbeats, ACKs)."""
+        mid = msg.get_msgId()
+        if mid == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU:
+            g = (msg.xgyro, msg.ygyro, msg.zgyro)
+            self.down.append((GyroSample(msg.time_usec * 1e-6, wire.f32x3(g)), None))
+        elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            q = wire.f32x4((msg.q1, msg.q2, msg.q3, msg.q4))
+            sample = AttitudeSample(msg.time_boot_ms * 1e-3, q)
+            self.down.append((sample, _truth(self.plant)))
+
+    def take(self) -> list[tuple[Any, _Truth | None]]:
+        out, self.down = self.down, []
+        return out
+
+    def controls(self, t_s: float, c: Vec3) -> Any:
+        """The command answering the sample at ``t_s`` (its time, as the daemon stamps it)."""
+        u = [c[0], c[1], c[2], 0.0, 0.0, 0.0, 0.0, 0.0]
+        return self.mav.set_actuator_control_target_encode(wire.time_boot_ms(t_s) * 1000, 0, 1, 1, u)
+
+    def interval(self, msg_id: int, hz: float) -> Any:
+        """MAV_CMD_SET_MESSAGE_INTERVAL as the daemon's link sends it (float32 parameters)."""
+        us = wire.f32x3((1e6 / hz, 0.0, 0.0))[0]
+        return self.mav.command_long_encode(1, 1, _SET_INTERVAL, 0, msg_id, us, 0, 0, 0, 0, 0)
+
+
+_SET_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+
+
+def _vehicle(cfg: Config, plant: Plant, link: _Wire, lockstep: bool) -> PlantVehicle:
+    """The SITL's vehicle (``qst-mav sitl --armed``, lockstep without a link model), its t = 0
+    sample out, then asked for the daemon's rates (``link.*_rate_hz``; IMU 0 = the vehicle's
+    default) as ``qst-mav run``'s handshake does."""
+    from sitl.params import plant_params
+
+    sc, lc = cfg.sensors, cfg.link
+    v = PlantVehicle(
+        plant, link.send, gyro=sc.gyro, attitude_rate_hz=sc.attitude_rate_hz,
+        imu_rate_hz=sc.imu_rate_hz, offboard_loss_s=cfg.failsafe.offboard_loss_timeout_s,
+        lockstep=lockstep, body_params=plant_params(plant),  # type: ignore[arg-type]
+    )  # fmt: skip
+    v.arm_at_start()
+    v.emit_due()
+    for mid, hz in (
+        (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, lc.attitude_rate_hz),
+        (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, lc.imu_rate_hz),
+    ):
+        if hz > 0.0:
+            v.on_message(link.interval(mid, hz), plant.t_s)
+    return v
+
+
+def _exchange(
+    vehicle: PlantVehicle, link: _Wire, pipeline: ControlPipeline, rec: _Recorder, net: Link | None
+) -> int:
+    """What the vehicle sent this step goes to the companion, whose answers go back: at once
+    without a link model (lockstep), else through :mod:`.netem` both ways. Returns how many
+    attitude samples went out (control cycles)."""
+    t, eps = vehicle.plant.t_s, 0.5 * vehicle.plant.step_s
+    cycles = 0
+    for sample, truth in link.take():
+        cycles += truth is not None
+        if net is not None:
+            net.down.send(t, (sample, truth))
+            continue
+        c = _companion(pipeline, rec, sample, truth)
+        if c is not None:
+            vehicle.on_message(link.controls(sample.t_s, c), t)
+    if net is not None:
+        for sample, truth in net.down.receive(t, eps):
             c = _companion(pipeline, rec, sample, truth)
-            assert c is not None
-            plant.command_controls(c)
-        else:
-            net.down.send(plant.t_s, (sample, truth))
-        return True
-    if att_msg_due:
-        # ATTITUDE (20 ms) at a step without ATTITUDE_QUATERNION draws its own samples.
-        plant.measure_attitude()
-        if gyro and not imu_due:
-            plant.measure_gyro()
-    return False
+            if c is not None:
+                net.up.send(t, link.controls(sample.t_s, c))
+        for m in net.up.receive(t, eps):
+            vehicle.on_message(m, t)
+    return cycles
 
 
 def run(
@@ -271,22 +275,22 @@ def run(
     plant.set_state(initial_q, vcfg.plant.initial_rate_rad_s)
     pipeline = build_pipeline(cfg, reference_spec, controller)
     net = Link(link, root.spawn(1)[0]) if link is not None else None
+    wire_ = _Wire(plant)
+    vehicle = _vehicle(vcfg, plant, wire_, lockstep=net is None)
 
-    streams = _Streams(vcfg, plant.step_s)
-    n_cycles = max(1, round(duration_s / streams.attitude_s))
-    report_every = max(1, round(0.5 / streams.attitude_s))
+    attitude_s = max(1.0 / cfg.link.attitude_rate_hz, plant.step_s)
+    n_cycles = max(1, round(duration_s / attitude_s))
+    report_every = max(1, round(0.5 / attitude_s))
     rec = _Recorder()
-    plant.command_controls((0.0, 0.0, 0.0))  # armed, as the SITL does when it arms
     k = 0
-    while k < n_cycles:
-        if _vehicle(plant, streams, pipeline, rec, net):
+    while True:
+        for _ in range(_exchange(vehicle, wire_, pipeline, rec, net)):
             k += 1
             if progress is not None and k % report_every == 0:
                 progress(plant.t_s)
-        if net is not None:
-            _deliver(net, plant, pipeline, rec)
-        if k < n_cycles:
-            plant.step()
+        if k >= n_cycles:
+            break
+        vehicle.step()
     if progress is not None:
         progress(plant.t_s)
     return rec.result(vcfg.actuators.kind in ("quanser", "rotor"))

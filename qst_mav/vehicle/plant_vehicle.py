@@ -115,6 +115,13 @@ class PlantVehicle(VehicleCore):
         super().__init__(send, offboard_loss_s=offboard_loss_s, log=log, **core)
         plant.motors_off()
 
+    def arm_at_start(self) -> None:
+        """Armed from the start (``qst-mav sitl --armed``): the operator's choice, before any
+        sample went out, so without the pre-arm checks and without a STATUSTEXT."""
+        self.armed = True
+        self.offboard.on_arm(self.plant.t_s)
+        self.on_armed(self.plant.t_s)
+
     # ---- the hooks ----
 
     def body_params(self) -> list[Param]:
