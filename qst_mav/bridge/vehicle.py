@@ -5,22 +5,26 @@ clock) to every call and hands the bytes it receives to :meth:`BridgeVehicle.on_
 frames go to a ``send(frame, droppable)`` callable. So the safety logic is tested with a fake
 clock and a fake rig (tests/test_bridge_vehicle.py) and run for real by :mod:`.cli`.
 
-To the companion it is system 1, component 1: HEARTBEAT at 1 Hz (MAV_TYPE_QUADROTOR, armed
-flag), ATTITUDE_QUATERNION time-stamped at the encoder read, ACTUATOR_CONTROL_TARGET (what is
-applied) when asked for, STATUSTEXT for events, COMMAND_ACK for MAV_CMD_COMPONENT_ARM_DISARM,
-MAV_CMD_SET_MESSAGE_INTERVAL and MAV_CMD_REQUEST_MESSAGE (MAV_RESULT_UNSUPPORTED for any other
-command), TIMESYNC replies. SET_ACTUATOR_CONTROL_TARGET (group 0: roll, pitch, yaw in -1..1)
+The MAVLink protocol (addressing, commands and their ACKs, COMMAND_INT, GET_MESSAGE_INTERVAL,
+modes, pre-arm checks, the offboard failsafe's disarm, parameters, TIMESYNC) is the vehicle
+core's (:class:`qst_mav.vehicle.core.VehicleCore`), the same as the SITL's; this module is the
+rig behind it. To the companion it is system 1, component 1: HEARTBEAT at 1 Hz
+(MAV_TYPE_QUADROTOR, armed flag, the mode), ATTITUDE_QUATERNION time-stamped at the encoder
+read, ACTUATOR_CONTROL_TARGET (what is applied) when asked for, STATUSTEXT for events. SET_ACTUATOR_CONTROL_TARGET (group 0: roll, pitch, yaw in -1..1)
 becomes torques (:func:`qst_mav.allocation.from_controls`) and then four voltages
 (:class:`qst_mav.allocation.QuanserMixer`), limited to the amplifier's +/-V_max.
 
 Safety, whatever the companion does:
 
-* no motor output before an explicit arm command; disarm = 0 V and amplifiers off;
+* no motor output before an explicit arm command, refused (MAV_RESULT_DENIED and a STATUSTEXT
+  reason) while an encoder is beyond its range or the attitude stream is off; disarm = 0 V and
+  amplifiers off;
 * a command is valid only if it is addressed to this system, group 0, three finite controls in
   -1..1, and answers a sample no older than ``watchdog_s`` (its ``time_usec`` is the vehicle time
   of the attitude sample it answers); anything else is rejected, counted and never applied;
 * watchdog: armed with the motors driven and no valid command for ``failsafe.watchdog_s`` ->
-  the safe state (0 V) at exactly that deadline; the next valid command resumes;
+  the safe state (0 V) at exactly that deadline; the next valid command resumes; lost for a
+  further QST_OBL_DISARM (2 s; a parameter) -> disarmed, as PX4's offboard failsafe does;
 * an encoder beyond the mechanical range (hard stop + ``bridge.range_margin_deg``) -> 0 V and
   disarmed, latched until the encoders are back in range and the companion arms again;
 * :meth:`shutdown` (SIGINT/SIGTERM in the CLI) -> 0 V and amplifiers off.
@@ -34,17 +38,17 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from qst_mav import mavcmd
 from qst_mav.allocation import QuanserMixer, from_controls
 from qst_mav.bridge import budget
 from qst_mav.bridge.encoders import EncoderGeometry, GimbalRateFilter
 from qst_mav.bridge.rig import SAFE_VOLTAGES, EncoderReading, Rig, Volts4
 from qst_mav.config import Config, ConfigError, actuator_torque_authority
-from qst_mav.framing import StreamMAVLink
 from qst_mav.signing import Signing
+from qst_mav.vehicle.commands import ACCEPTED, UNSUPPORTED
+from qst_mav.vehicle.core import VehicleCore
+from qst_mav.vehicle.protocol import COMPONENT_ID, MSG_AUTOPILOT_VERSION, SYSTEM_ID
 
-SYSTEM_ID = 1
-COMPONENT_ID = 1
+__all__ = ["COMPONENT_ID", "SYSTEM_ID", "BridgeStats", "BridgeVehicle"]
 
 ATTITUDE_QUATERNION = budget.ATTITUDE_QUATERNION
 ACTUATOR_CONTROL_TARGET = budget.ACTUATOR_CONTROL_TARGET
@@ -56,6 +60,7 @@ MAX_AGES = 1 << 20  # latency samples kept (8 MiB; over an hour at 250 Hz)
 
 Send = Callable[[bytes, bool], object]
 Log = Callable[[str, str], None]  # (level, text)
+Answer = Callable[[int], None]
 
 
 @dataclass
@@ -84,9 +89,10 @@ class BridgeStats:
         return dict(self.__dict__)
 
 
-class BridgeVehicle:
+class BridgeVehicle(VehicleCore):
     """One rig, one serial peer. Call :meth:`step` from the loop and :meth:`on_bytes` with what
-    arrives; both return nothing the caller must act on except :meth:`step`'s next deadline."""
+    arrives; both return nothing the caller must act on except :meth:`step`'s next deadline.
+    The core's times are the bridge clock (``now_s``)."""
 
     def __init__(
         self,
@@ -106,29 +112,26 @@ class BridgeVehicle:
             )
         self.cfg = cfg
         self.rig = rig
-        self._send = send
-        self._log = log or (lambda level, text: None)
+        self._send_bytes = send
         self.boot_s = boot_s
         self.baud = baud
         self.geometry = EncoderGeometry.from_config(cfg)
         self.rates = GimbalRateFilter()
         self.mixer = QuanserMixer(cfg.actuators)
         self.authority_nm = actuator_torque_authority(cfg.actuators)
-        self.watchdog_s = cfg.failsafe.watchdog_s
         self.stats = BridgeStats()
         # Encoder read -> voltages applied, per applied command (the loop's real latency).
         self.command_age_s = array("d")
-
+        super().__init__(
+            self._emit, offboard_loss_s=cfg.failsafe.watchdog_s, loss_hi_s=10.0,
+            signing_key=signing_key, log=log or (lambda level, text: None),
+        )  # fmt: skip
         # A stream parser that resynchronises right after a false frame (qst_mav.framing).
-        self.mav = StreamMAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
-        self.mav.robust_parsing = True
-        self.signing = Signing.from_key(signing_key)
+        self.parser = self.new_parser()
         self.signed = self.signing is not None
-        if self.signing is not None:
-            self.signing.install(self.mav)
+        self._init_state(cfg)
 
-        # State.
-        self.armed = False
+    def _init_state(self, cfg: Config) -> None:
         self.fault: str | None = None  # latched range fault
         self.voltages: Volts4 = SAFE_VOLTAGES
         self.controls: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -137,7 +140,6 @@ class BridgeVehicle:
         self.last_reading: EncoderReading | None = None
         self.last_rates: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.stopped = False
-
         # Streams: requested rates, the budget plan that grants them, and their schedules.
         self.default_hz: dict[int, float] = {
             ATTITUDE_QUATERNION: cfg.sensors.attitude_rate_hz,
@@ -149,15 +151,23 @@ class BridgeVehicle:
         self.plan = self._plan()
         self._next: dict[int, float] = {}
         self._read_period = 1.0 / cfg.bridge.read_rate_hz
-        self._next_read = boot_s
-        self._next_heartbeat = boot_s
+        self._next_read = self.boot_s
+        self._next_heartbeat = self.boot_s
         self._peers: set[tuple[int, int]] = set()
         self._last_att_ms = -1
+
+    @property
+    def watchdog_s(self) -> float:
+        """COM_OF_LOSS_T: the watchdog and the oldest sample a command may answer."""
+        return self.offboard.loss_s
 
     # ---- time ----
 
     def time_boot_ms(self, t_s: float) -> int:
         return max(0, round((t_s - self.boot_s) * 1000.0))
+
+    def vehicle_time_ns(self, t: float) -> int:
+        return int((t - self.boot_s) * 1e9)
 
     # ---- outgoing ----
 
@@ -165,48 +175,34 @@ class BridgeVehicle:
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.stats.tx_frames += 1
-        if self._send(bytes(buf), droppable) is False:
+        if self._send_bytes(bytes(buf), droppable) is False:
             self.stats.tx_dropped += 1
+
+    def event(self, severity: str, text: str, detail: str = "") -> None:
+        self.stats.statustexts += 1
+        super().event(severity, text, detail)
 
     def statustext(self, severity: str, text: str, detail: str = "") -> None:
         """STATUSTEXT (50 characters) to the companion; the same line, with ``detail``, to the
         log."""
-        sev = {
-            "emergency": mavlink2.MAV_SEVERITY_EMERGENCY,
-            "critical": mavlink2.MAV_SEVERITY_CRITICAL,
-            "error": mavlink2.MAV_SEVERITY_ERROR,
-            "warning": mavlink2.MAV_SEVERITY_WARNING,
-            "notice": mavlink2.MAV_SEVERITY_NOTICE,
-            "info": mavlink2.MAV_SEVERITY_INFO,
-        }[severity]
-        self._log(severity, f"{text} ({detail})" if detail else text)
-        self.stats.statustexts += 1
-        self._emit(self.mav.statustext_encode(sev, text[:50].encode("ascii", "replace")))
+        self.event(severity, text, detail)
+
+    def mav_state(self) -> int:
+        if self.fault is not None:
+            return int(mavlink2.MAV_STATE_EMERGENCY)
+        if self.watchdog_tripped:
+            return int(mavlink2.MAV_STATE_CRITICAL)
+        return super().mav_state()
 
     def _heartbeat(self) -> None:
         if self.signing is not None:
             self.signing.housekeeping()  # 1 Hz: stream timestamps saved next to the key
-        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.armed:
-            base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-        if self.fault is not None:
-            state = mavlink2.MAV_STATE_EMERGENCY
-        elif self.watchdog_tripped:
-            state = mavlink2.MAV_STATE_CRITICAL
-        elif self.armed:
-            state = mavlink2.MAV_STATE_ACTIVE
-        else:
-            state = mavlink2.MAV_STATE_STANDBY
-        self._emit(
-            self.mav.heartbeat_encode(
-                mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC, base, 0, state
-            )
-        )
+        self.emit(self.heartbeat_msg())
 
     def _attitude(self, r: EncoderReading, droppable: bool = True) -> None:
         q = self.geometry.attitude(r.counts)
         p, qr, rr = self.last_rates
-        self._emit(
+        self.emit(
             self.mav.attitude_quaternion_encode(
                 self.time_boot_ms(r.t_s), q[0], q[1], q[2], q[3], p, qr, rr, [0.0] * 4
             ),
@@ -217,15 +213,12 @@ class BridgeVehicle:
 
     def _actuator_target(self, now_s: float, droppable: bool = True) -> None:
         c = self.controls
-        self._emit(
+        self.emit(
             self.mav.actuator_control_target_encode(
                 int((now_s - self.boot_s) * 1e6), 0, [c[0], c[1], c[2], 0.0, 0.0, 0.0, 0.0, 0.0]
             ),
             droppable,
         )
-
-    def _ack(self, command: int, result: int) -> None:
-        self._emit(self.mav.command_ack_encode(command, result))
 
     # ---- the motors ----
 
@@ -238,27 +231,42 @@ class BridgeVehicle:
         if self.voltages != SAFE_VOLTAGES:
             self._output(SAFE_VOLTAGES)
 
-    def arm(self, now_s: float) -> int:
-        """Arm on request; refused while a range fault is latched and the encoders are out of
-        range. Motors stay at 0 V until the first valid command."""
+    def prearm_failures(self, t: float) -> list[str]:
+        """An encoder beyond its range (the latched fault, while it lasts), then the core's."""
+        if self.last_reading is None:
+            self._read(t)
         if self.fault is not None:
             r = self.last_reading
-            still = r is not None and self.geometry.range_fault(r.counts) is not None
-            if still:
-                self.statustext("error", "arm refused: encoder out of range")
-                return int(mavlink2.MAV_RESULT_DENIED)
-            self.fault = None
-        if not self.armed:
-            self.rig.enable()
-            self.armed = True
-            self.watchdog_tripped = False
-            self.last_valid_cmd_s = None
-            self.rates.reset()
-            self.statustext("info", "armed")
-        return int(mavlink2.MAV_RESULT_ACCEPTED)
+            if r is not None and self.geometry.range_fault(r.counts) is not None:
+                return ["encoder out of range"]
+        return super().prearm_failures(t)
+
+    def attitude_valid(self) -> bool:
+        return self.last_reading is not None
+
+    def on_armed(self, t: float) -> None:
+        """Motors stay at 0 V until the first valid command."""
+        self.fault = None
+        self.rig.enable()
+        self.watchdog_tripped = False
+        self.last_valid_cmd_s = None
+        self.rates.reset()
+
+    def on_disarmed(self, t: float) -> None:
+        self._safe()
+        self.rig.disable()
+
+    def on_offboard_lost(self, t: float) -> None:
+        """The watchdog (:meth:`_check_watchdog`) has made the motors safe and said so."""
+
+    def disarm_at(self, t: float, reason: str = "disarmed", answer: Answer | None = None) -> None:
+        self.disarm(reason)
+        if answer is not None:
+            answer(ACCEPTED)
 
     def disarm(self, reason: str = "disarmed") -> None:
         self._safe()
+        self.offboard.on_disarm()
         if self.armed:
             self.armed = False
             self.rig.disable()
@@ -268,7 +276,7 @@ class BridgeVehicle:
 
     def on_bytes(self, data: bytes, now_s: float) -> None:
         """Parse what arrived; bad frames (CRC, framing) are counted and skipped."""
-        msgs = self.mav.parse_buffer(data)
+        msgs = self.parser.parse_buffer(data)
         if not msgs:
             return
         for m in msgs:
@@ -288,26 +296,19 @@ class BridgeVehicle:
             self.stats.rx_unknown += 1
             return
         self.stats.rx_frames += 1
-        try:
-            self._dispatch(t, m, now_s)
-        except Exception:  # a bug must not leave the motors driven by a dead process
-            self.stats.handler_errors += 1
+        super().on_message(m, now_s)
+        c, st = self.counters, self.stats
+        st.commands_foreign, st.commands_denied = c.wrong_target, c.denied_commands
+        st.handler_errors = c.handler_errors
 
-    def _dispatch(self, t: str, m: mavlink2.MAVLink_message, now_s: float) -> None:
-        if t == "HEARTBEAT":
-            peer = (m.get_srcSystem(), m.get_srcComponent())
-            if peer not in self._peers:
-                # A new companion: it did not hear what was said before it opened the line.
-                self._peers.add(peer)
+    def on_peer_heartbeat(self, m: mavlink2.MAVLink_message, t: float) -> None:
+        peer = (m.get_srcSystem(), m.get_srcComponent())
+        if peer not in self._peers:
+            # A new companion: it did not hear what was said before it opened the line.
+            self._peers.add(peer)
+            if self._log is not None:
                 self._log("info", f"companion {peer[0]}/{peer[1]} on the line")
-                self._announce_reductions()
-        elif t == "SET_ACTUATOR_CONTROL_TARGET":
-            self._on_actuator(m, now_s)
-        elif t == "COMMAND_LONG":
-            self._on_command(m, now_s)
-        elif t == "TIMESYNC" and m.tc1 == 0:
-            now_ns = int((now_s - self.boot_s) * 1e9)
-            self._emit(self.mav.timesync_encode(now_ns, m.ts1))
+            self._announce_reductions()
 
     def _command_age_s(self, m: mavlink2.MAVLink_message, now_s: float) -> float | None:
         """Seconds since the encoder read the command answers, or None if it is not valid."""
@@ -321,15 +322,13 @@ class BridgeVehicle:
         age_s: float = (now_s - self.boot_s) - m.time_usec * 1e-6
         return age_s if -0.002 <= age_s <= self.watchdog_s else None
 
-    def _on_actuator(self, m: mavlink2.MAVLink_message, now_s: float) -> None:
-        if m.target_system != SYSTEM_ID or m.target_component not in (0, COMPONENT_ID):
-            self.stats.commands_foreign += 1
-            return
+    def on_setpoint(self, m: mavlink2.MAVLink_message, now_s: float) -> None:
         age_s = self._command_age_s(m, now_s)
         if age_s is None:
             self.stats.commands_rejected += 1
             return
-        if not self.armed:
+        apply, _ = self.offboard.setpoint(now_s, self.armed)
+        if not apply:
             self.stats.commands_ignored_disarmed += 1
             return
         if len(self.command_age_s) < MAX_AGES:
@@ -344,61 +343,37 @@ class BridgeVehicle:
         self.controls = c
         self._output(v)
         self.stats.commands_applied += 1
+        self.counters.commands_applied += 1
 
-    def _deny(self, cmd: int) -> None:
-        self.stats.commands_denied += 1
-        self._ack(cmd, mavlink2.MAV_RESULT_DENIED)
+    # ---- streams (the link budget) ----
 
-    def _on_command(self, m: mavlink2.MAVLink_message, now_s: float) -> None:
-        """Parameters checked (:mod:`qst_mav.mavcmd`) before anything changes; a bad one is
-        answered MAV_RESULT_DENIED and counted. Arming must name this system; requests may be
-        broadcast."""
-        cmd = m.command
-        if not mavcmd.addressed(
-            m, SYSTEM_ID, COMPONENT_ID, broadcast=cmd != mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
-        ):
-            self.stats.commands_foreign += 1
-            return
-        if cmd == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
-            arm = mavcmd.arm_flag(m.param1)
-            if arm is None:
-                self._deny(cmd)
-            elif arm:
-                self._ack(cmd, self.arm(now_s))
-            else:
-                self.disarm()
-                self._ack(cmd, mavlink2.MAV_RESULT_ACCEPTED)
-        elif cmd == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
-            mid, us = mavcmd.message_id(m.param1), mavcmd.interval_us(m.param2)
-            if mid is None or us is None:
-                self._deny(cmd)
-            else:
-                self._ack(cmd, self._set_interval(mid, us, now_s))
-        elif cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE:
-            self._on_request(cmd, mavcmd.message_id(m.param1), now_s)
-        else:
-            self._ack(cmd, mavlink2.MAV_RESULT_UNSUPPORTED)
+    def can_send(self, mid: int) -> bool:
+        return mid in (HEARTBEAT, *STREAMABLE, MSG_AUTOPILOT_VERSION)
 
-    def _on_request(self, cmd: int, msg_id: int | None, now_s: float) -> None:
-        if msg_id is None:
-            self._deny(cmd)
-        elif msg_id == HEARTBEAT:
-            self._ack(cmd, mavlink2.MAV_RESULT_ACCEPTED)
+    def send_now(self, mid: int, t: float) -> None:
+        if mid == HEARTBEAT:
             self._heartbeat()
-        elif msg_id == ATTITUDE_QUATERNION:
-            self._ack(cmd, mavlink2.MAV_RESULT_ACCEPTED)
-            self._attitude(self._read(now_s), droppable=False)
-        elif msg_id == ACTUATOR_CONTROL_TARGET:
-            self._ack(cmd, mavlink2.MAV_RESULT_ACCEPTED)
-            self._actuator_target(now_s, droppable=False)
-        else:
-            self._ack(cmd, mavlink2.MAV_RESULT_UNSUPPORTED)
+        elif mid == ATTITUDE_QUATERNION:
+            self._attitude(self._read(t), droppable=False)
+        elif mid == ACTUATOR_CONTROL_TARGET:
+            self._actuator_target(t, droppable=False)
+        elif mid == MSG_AUTOPILOT_VERSION:
+            self.emit(self.autopilot_version_msg())
 
-    def _set_interval(self, msg_id: int, interval_us: float, now_s: float) -> int:
+    def interval_us(self, mid: int) -> int:
+        """What the budget granted: 0 not available, -1 off."""
+        if mid == HEARTBEAT:
+            return 1_000_000
+        if mid not in STREAMABLE:
+            return 0
+        hz = self.plan.granted_hz.get(mid, 0.0)
+        return round(1e6 / hz) if hz > 0.0 else -1
+
+    def set_interval(self, msg_id: int, interval_us: float, now_s: float) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL: -1 off, 0 default, else the period in us; the granted
         rate is what the link budget allows, and a cut is said in STATUSTEXT."""
         if msg_id not in STREAMABLE:
-            return int(mavlink2.MAV_RESULT_UNSUPPORTED)
+            return UNSUPPORTED
         if interval_us == -1.0:
             hz = 0.0
         elif interval_us == 0.0:
@@ -407,7 +382,7 @@ class BridgeVehicle:
             hz = min(1e6 / interval_us, MAX_STREAM_HZ)
         self.requested_hz[msg_id] = hz
         self._replan(now_s)
-        return int(mavlink2.MAV_RESULT_ACCEPTED)
+        return ACCEPTED
 
     def _plan(self) -> budget.StreamPlan:
         return budget.plan_streams(
@@ -422,7 +397,8 @@ class BridgeVehicle:
     def _replan(self, now_s: float) -> None:
         plan = self._plan()
         self.plan = plan
-        self._log("info", plan.describe())
+        if self._log is not None:
+            self._log("info", plan.describe())
         self._announce_reductions()
         for k in list(self._next):
             if plan.granted_hz.get(k, 0.0) <= 0.0:
@@ -492,6 +468,7 @@ class BridgeVehicle:
             self._heartbeat()
             self._next_heartbeat = now_s + 1.0
         deadline = self._check_watchdog(now_s)
+        self.check_offboard(now_s)  # the mode falls back; a long loss disarms
         times = [self._next_read, self._next_heartbeat, *self._next.values()]
         if retry is not None:
             times = [t if t > now_s else retry for t in times]

@@ -64,7 +64,7 @@ class CommandHandler:
         elif arm:
             self.core.arm(t, lambda r: self.ack(m, r))
         else:
-            self.core.disarm(t, answer=lambda r: self.ack(m, r))
+            self.core.disarm_at(t, answer=lambda r: self.ack(m, r))
 
     def _set_interval(self, m: Any, t: float) -> None:
         mid, us = mavcmd.message_id(m.param1), mavcmd.interval_us(m.param2)

@@ -146,7 +146,7 @@ class VehicleCore:
                 self.commands.handle(m, t)
         elif mid == _M.MAVLINK_MSG_ID_TIMESYNC:
             if m.tc1 == 0:
-                self.emit(self.mav.timesync_encode(int(t * 1e9), m.ts1))
+                self.emit(self.mav.timesync_encode(self.vehicle_time_ns(t), m.ts1))
         elif mid == _M.MAVLINK_MSG_ID_SET_MODE:
             if self.for_us(m):
                 self._set_mode_message(m, t)
@@ -189,7 +189,7 @@ class VehicleCore:
             answer(result)
         return result
 
-    def disarm(
+    def disarm_at(
         self, t: float, reason: str = "disarmed", answer: Callable[[int], None] | None = None
     ) -> None:
         """Disarm (always possible); ``answer`` (the COMMAND_ACK) goes out before the news."""
@@ -218,7 +218,7 @@ class VehicleCore:
             self.on_offboard_lost(t)
         elif what == ob.DISARM:
             self.counters.failsafe_disarms += 1
-            self.disarm(t, f"offboard lost {self.offboard.disarm_s:g}s: disarmed")
+            self.disarm_at(t, f"offboard lost {self.offboard.disarm_s:g}s: disarmed")
 
     def prearm_failures(self, t: float) -> list[str]:
         """Why arming would be refused now (empty: it is not). Checks every vehicle makes: the
@@ -262,6 +262,10 @@ class VehicleCore:
 
     def attitude_valid(self) -> bool:
         raise NotImplementedError
+
+    def vehicle_time_ns(self, t: float) -> int:
+        """TIMESYNC's tc1: the vehicle time of ``t``."""
+        return int(t * 1e9)
 
     def mav_state(self) -> int:
         return int(mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY)
