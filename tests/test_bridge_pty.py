@@ -18,7 +18,6 @@ from qst_mav.bridge.harness import SimBridgePty
 from qst_mav.bridge.relay import PacedRelay
 
 CONFIG = "configs/quanser_3dof.toml"
-WATCHDOG_S = 0.1  # configs/quanser_3dof.toml [failsafe] watchdog_s
 
 
 # ---- the relay on its own ------------------------------------------------------------------
@@ -124,6 +123,13 @@ class Companion:
                 return m
         raise AssertionError(f"no COMMAND_ACK for {cmd} in {timeout_s} s")
 
+    def set_param(self, name: str, value: float, timeout_s: float = 3.0):
+        """PARAM_SET; the PARAM_VALUE that answers it."""
+        self.mav.param_set_send(1, 1, name.encode(), value, 9)  # MAV_PARAM_TYPE_REAL32
+        m = self.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=timeout_s)
+        assert m is not None, f"no PARAM_VALUE for {name}"
+        return m
+
     def collect(self, seconds: float, answer=None) -> list:
         """ATTITUDE_QUATERNION samples for ``seconds``; ``answer(sample)`` -> controls or None."""
         out = []
@@ -195,16 +201,28 @@ def _ground_truth(path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
+# The watchdog's own exactness (the safe state at exactly watchdog_s) is tested with a fake clock
+# in tests/test_bridge_vehicle.py. Here, over a real line and two processes on a loaded machine,
+# the watchdog is set to PTY_WATCHDOG_S through the parameter protocol so that an ordinary pause
+# of either process while the companion is answering cannot trip it, and the cut may come late
+# by a scheduling delay (PTY_LATE_S), never early.
+PTY_WATCHDOG_S = 0.3
+PTY_LATE_S = 0.2
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(30)
 def test_watchdog_stops_the_motors_when_the_commands_stop(tmp_path):
     """Arm, answer every sample for 1 s, then go silent: the plant's motor voltages (its own
-    ground-truth log, 1 ms steps) fall to 0 V watchdog_s after the last command, not before."""
+    ground-truth log, 1 ms steps) fall to 0 V no sooner than the watchdog after the last
+    command, and stay there."""
     log = tmp_path / "truth.csv"
     with SimBridgePty(CONFIG, 921600, bridge_args=["--log", str(log)]) as bridge:
         comp = Companion(bridge)
         try:
             comp.heartbeat()
+            got = comp.set_param("COM_OF_LOSS_T", PTY_WATCHDOG_S)
+            assert got.param_value == pytest.approx(PTY_WATCHDOG_S)
             assert comp.command(400, 1.0).result == 0
             k = [0]
 
@@ -213,10 +231,10 @@ def test_watchdog_stops_the_motors_when_the_commands_stop(tmp_path):
                 return (0.05 * math.sin(0.1 * k[0]), 0.05, 0.0)  # a new voltage each command
 
             comp.collect(1.0, answer)
-            comp.collect(0.5)
+            comp.collect(PTY_WATCHDOG_S + PTY_LATE_S + 0.5)
         finally:
             comp.close()
-        assert bridge.wait_for_line("watchdog", 1.0) is not None
+        assert bridge.wait_for_line("watchdog", 2.0) is not None
     rows = _ground_truth(log)
     volts = [
         (r["t_s"], (r["v_front_v"], r["v_back_v"], r["v_left_v"], r["v_right_v"])) for r in rows
@@ -231,7 +249,7 @@ def test_watchdog_stops_the_motors_when_the_commands_stop(tmp_path):
         i -= 1
     t_last_cmd = volts[i][0]
     gap = t_zero - t_last_cmd
-    assert WATCHDOG_S - 0.003 <= gap <= WATCHDOG_S + 0.005
+    assert PTY_WATCHDOG_S - 0.003 <= gap <= PTY_WATCHDOG_S + PTY_LATE_S
     assert all(v == (0.0, 0.0, 0.0, 0.0) for _, v in volts[last_driven + 1 :])
     assert bridge.bridge_stats["watchdog_trips"] == 1
 
