@@ -55,7 +55,7 @@ class CommandHandler:
         if fn is None:
             self.ack(m, UNSUPPORTED)
         else:
-            fn(m, t)
+            self.core.answering(lambda: fn(m, t))
 
     def _arm_disarm(self, m: Any, t: float) -> None:
         arm = mavcmd.arm_flag(m.param1)

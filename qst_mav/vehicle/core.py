@@ -68,6 +68,7 @@ class VehicleCore:
         self.armed = False
         self.offboard = ob.Offboard(offboard_loss_s, disarm_s, auto_offboard=auto_offboard)
         self._loss_hi_s = loss_hi_s
+        self._held: list[tuple[str, str, str]] | None = None  # events held behind an ACK
         self.commands = CommandHandler(self)
         self.params = ParamServer(self.param_table(), self.mav, self.emit)
 
@@ -77,10 +78,25 @@ class VehicleCore:
         self._send(msg, droppable)
 
     def event(self, severity: str, text: str, detail: str = "") -> None:
-        """STATUSTEXT (50 characters) to the link; the same line, with ``detail``, to the log."""
+        """STATUSTEXT (50 characters) to the link; the same line, with ``detail``, to the log.
+        While a command is handled the event waits for its COMMAND_ACK (:meth:`answering`)."""
+        if self._held is not None:
+            self._held.append((severity, text, detail))
+            return
         if self._log is not None:
             self._log(severity, f"{text} ({detail})" if detail else text)
         self.emit(self.mav.statustext_encode(SEVERITY[severity], text[:50].encode("ascii", "replace")))
+
+    def answering(self, handle: Callable[[], None]) -> None:
+        """Run ``handle`` (which sends one COMMAND_ACK), then the events it raised: the
+        requester reads its answer first, whatever the outcome."""
+        self._held = held = []
+        try:
+            handle()
+        finally:
+            self._held = None
+            for ev in held:
+                self.event(*ev)
 
     def heartbeat_msg(self) -> Any:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -158,12 +174,14 @@ class VehicleCore:
 
     def _set_mode_message(self, m: Any, t: float) -> None:
         # SET_MODE has no answer of its own; PX4 acknowledges it as MAV_CMD_DO_SET_MODE.
-        result = self.set_mode(int(m.custom_mode), t)
-        self.emit(
-            self.mav.command_ack_encode(
+        def handle() -> None:
+            result = self.set_mode(int(m.custom_mode), t)
+            ack = self.mav.command_ack_encode(
                 _M.MAV_CMD_DO_SET_MODE, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()
             )
-        )
+            self.emit(ack)
+
+        self.answering(handle)
 
     # ---- arming, modes, the failsafe ----
 
