@@ -12,7 +12,14 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl.cli import PX4_OUTS, stream_outs
 from sitl.harness import MavClient, SitlProcess
 
-NAMES = ["COM_OF_LOSS_T", "QST_DIST_X", "QST_DIST_Y", "QST_DIST_Z", "QST_ATT_NOISE", "QST_OBL_DISARM"]
+NAMES = [
+    "COM_OF_LOSS_T",
+    "QST_DIST_X",
+    "QST_DIST_Y",
+    "QST_DIST_Z",
+    "QST_ATT_NOISE",
+    "QST_OBL_DISARM",
+]
 
 
 def test_streams_to_px4s_ports_unless_switched_off():

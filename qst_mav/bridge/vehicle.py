@@ -10,8 +10,9 @@ modes, pre-arm checks, the offboard failsafe's disarm, parameters, TIMESYNC) is 
 core's (:class:`qst_mav.vehicle.core.VehicleCore`), the same as the SITL's; this module is the
 rig behind it. To the companion it is system 1, component 1: HEARTBEAT at 1 Hz
 (MAV_TYPE_QUADROTOR, armed flag, the mode), ATTITUDE_QUATERNION time-stamped at the encoder
-read, ACTUATOR_CONTROL_TARGET (what is applied) when asked for, STATUSTEXT for events. SET_ACTUATOR_CONTROL_TARGET (group 0: roll, pitch, yaw in -1..1)
-becomes torques (:func:`qst_mav.allocation.from_controls`) and then four voltages
+read, ACTUATOR_CONTROL_TARGET (what is applied) when asked for, STATUSTEXT for events.
+SET_ACTUATOR_CONTROL_TARGET (group 0: roll, pitch, yaw in -1..1) becomes torques
+(:func:`qst_mav.allocation.from_controls`) and then four voltages
 (:class:`qst_mav.allocation.QuanserMixer`), limited to the amplifier's +/-V_max.
 
 Safety, whatever the companion does:
@@ -432,7 +433,8 @@ class BridgeVehicle(VehicleCore):
                 self._next[k] = now_s
         self._next_read = now_s
         self._next_heartbeat = now_s
-        self._log("info", self.plan.describe())
+        if self._log is not None:
+            self._log("info", self.plan.describe())
         self._announce_reductions()
 
     def _announce_reductions(self) -> None:

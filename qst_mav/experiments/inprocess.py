@@ -188,7 +188,9 @@ class _Wire:
     def controls(self, t_s: float, c: Vec3) -> Any:
         """The command answering the sample at ``t_s`` (its time, as the daemon stamps it)."""
         u = [c[0], c[1], c[2], 0.0, 0.0, 0.0, 0.0, 0.0]
-        return self.mav.set_actuator_control_target_encode(wire.time_boot_ms(t_s) * 1000, 0, 1, 1, u)
+        return self.mav.set_actuator_control_target_encode(
+            wire.time_boot_ms(t_s) * 1000, 0, 1, 1, u
+        )
 
     def interval(self, msg_id: int, hz: float) -> Any:
         """MAV_CMD_SET_MESSAGE_INTERVAL as the daemon's link sends it (float32 parameters)."""
@@ -209,7 +211,7 @@ def _vehicle(cfg: Config, plant: Plant, link: _Wire, lockstep: bool) -> PlantVeh
     v = PlantVehicle(
         plant, link.send, gyro=sc.gyro, attitude_rate_hz=sc.attitude_rate_hz,
         imu_rate_hz=sc.imu_rate_hz, offboard_loss_s=cfg.failsafe.offboard_loss_timeout_s,
-        lockstep=lockstep, body_params=plant_params(plant),  # type: ignore[arg-type]
+        lockstep=lockstep, body_params=plant_params(plant),
     )  # fmt: skip
     v.arm_at_start()
     v.emit_due()

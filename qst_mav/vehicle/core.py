@@ -85,12 +85,15 @@ class VehicleCore:
             return
         if self._log is not None:
             self._log(severity, f"{text} ({detail})" if detail else text)
-        self.emit(self.mav.statustext_encode(SEVERITY[severity], text[:50].encode("ascii", "replace")))
+        self.emit(
+            self.mav.statustext_encode(SEVERITY[severity], text[:50].encode("ascii", "replace"))
+        )
 
     def answering(self, handle: Callable[[], None]) -> None:
         """Run ``handle`` (which sends one COMMAND_ACK), then the events it raised: the
         requester reads its answer first, whatever the outcome."""
-        self._held = held = []
+        held: list[tuple[str, str, str]] = []
+        self._held = held
         try:
             handle()
         finally:

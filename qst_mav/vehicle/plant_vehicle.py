@@ -210,7 +210,7 @@ class PlantVehicle(VehicleCore):
         for mid in due:
             msg = self.sensors.encode(self.mav, mid, True)
             self.emit(msg)
-            if mid == MSG_ATTITUDE_QUATERNION or mid == MSG_HIGHRES_IMU:
+            if mid in (MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU):
                 if msgs is None:
                     msgs = []
                 msgs.append(msg)
@@ -244,4 +244,3 @@ class PlantVehicle(VehicleCore):
 
     def attitude_streaming(self) -> bool:
         return self.schedule.streams[MSG_ATTITUDE_QUATERNION].interval_s is not None
-

@@ -29,9 +29,7 @@ class Stream:
 class StreamSchedule:
     """Streams in their send order within one step (``order``), due every interval."""
 
-    def __init__(
-        self, streams: dict[int, Stream], step_s: float, eps: float | None = None
-    ) -> None:
+    def __init__(self, streams: dict[int, Stream], step_s: float, eps: float | None = None) -> None:
         self.streams = streams
         self.order = tuple(streams)
         self.step_s = step_s
