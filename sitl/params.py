@@ -21,8 +21,8 @@ VehicleCore`); the middle three to the plant (:func:`plant_params`).
 
 from __future__ import annotations
 
+from qst_mav.sitl.plant import Plant
 from qst_mav.vehicle.params import Param, ParamServer
-from sitl.plant import Plant
 
 __all__ = ["Param", "ParamServer", "plant_params"]
 

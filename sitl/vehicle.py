@@ -1,4 +1,4 @@
-"""The SITL vehicle: the :class:`sitl.plant.Plant` behind a MAVLink 2 UDP server.
+"""The SITL vehicle: the :class:`qst_mav.sitl.plant.Plant` behind a MAVLink 2 UDP server.
 
 The vehicle itself (commands, streams, lockstep matching, modes, the failsafe, parameters)
 is :class:`qst_mav.vehicle.plant_vehicle.PlantVehicle`, which has no I/O; this module is its
@@ -43,12 +43,13 @@ from typing import Any, TextIO
 from pymavlink.dialects.v20 import common as mavlink
 
 from qst_mav.config import Config
+from qst_mav.errors import QstMavError
 from qst_mav.framing import DatagramParsers
 from qst_mav.signing import Signing
+from qst_mav.sitl.params import plant_params
+from qst_mav.sitl.plant import LOG_COLUMNS, Plant
 from qst_mav.vehicle.counters import Counters
 from qst_mav.vehicle.plant_vehicle import PlantVehicle
-from sitl.params import plant_params
-from sitl.plant import LOG_COLUMNS, Plant
 
 __all__ = ["Counters", "GroundTruthLog", "LockstepTimeoutError", "Vehicle"]
 
@@ -58,12 +59,12 @@ MAX_DATAGRAMS_PER_POLL = 256
 RESEND_S = 0.2  # lockstep: resend the awaited sample this often while waiting
 
 
-class LockstepTimeoutError(RuntimeError):
+class LockstepTimeoutError(QstMavError, RuntimeError):
     """The controller stopped answering in lockstep mode."""
 
 
 class GroundTruthLog:
-    """CSV of :data:`sitl.plant.LOG_COLUMNS`, one row per plant step, written in blocks."""
+    """CSV of :data:`qst_mav.sitl.plant.LOG_COLUMNS`, one row per plant step, written in blocks."""
 
     def __init__(self, path: str, block_rows: int = 2000) -> None:
         self._f = open(path, "w", encoding="ascii", newline="")  # noqa: SIM115 (closed in close)

@@ -16,16 +16,18 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
+from support import CONFIGS
 
 from qst_mav import config
-from qst_mav.bridge.harness import SimBridgePty
+from qst_mav.sitl.params import plant_params
+from qst_mav.sitl.plant import Plant
+from qst_mav.sitl.process import SitlProcess
+from qst_mav.testing.bridge_pty import SimBridgePty
+from qst_mav.testing.mavclient import MavClient
 from qst_mav.vehicle.plant_vehicle import PlantVehicle
 from qst_mav.vehicle.protocol import MODE_MANUAL, MODE_OFFBOARD
-from sitl.harness import MavClient, SitlProcess
-from sitl.params import plant_params
-from sitl.plant import Plant
 
-CONFIG = "configs/quanser_3dof.toml"  # the bridge drives the Quanser rig: all three fly it
+CONFIG = str(CONFIGS / "quanser_3dof.toml")  # the bridge drives the Quanser rig: all three fly it
 CFG = config.load(CONFIG)
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED

@@ -10,13 +10,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
+from support import CONFIGS
 
 from qst_mav import config
+from qst_mav.sitl.plant import Plant
 from qst_mav.vehicle.offboard import DISARM, LOST, Offboard
 from qst_mav.vehicle.plant_vehicle import PlantVehicle
 from qst_mav.vehicle.protocol import MODE_MANUAL, MODE_OFFBOARD, MSG_SIM_STATE
 from qst_mav.vehicle.streams import Stream, StreamSchedule
-from sitl.plant import Plant
 
 LOSS_S, DISARM_S = 0.1, 2.0
 
@@ -97,7 +98,7 @@ def test_set_interval_keeps_the_phase_and_off_and_default():
 
 
 def _vehicle(sim_state_us: float) -> tuple[Plant, PlantVehicle, list]:
-    cfg = config.load("configs/free_body.toml")
+    cfg = config.load(CONFIGS / "free_body.toml")
     plant = Plant.from_config(cfg, np.random.default_rng(5))
     plant.set_state((0.9, 0.3, 0.2, 0.1), (0.4, -0.3, 0.2))
     out: list = []

@@ -1,5 +1,5 @@
 """The in-process transport: the daemon's :class:`~qst_mav.pipeline.ControlPipeline` against
-``sitl.plant.Plant`` in one loop, no sockets.
+``qst_mav.sitl.plant.Plant`` in one loop, no sockets.
 
 It runs the same stages as the MAVLink path (the SITL in lockstep and ``qst-mav run``), with the
 same sensor models and the same seed, in the same order: at each attitude period the vehicle
@@ -32,7 +32,7 @@ from qst_mav.vehicle.plant_vehicle import PlantVehicle
 
 if TYPE_CHECKING:
     from qst_mav.experiments.runner import RunRequest
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
 Progress = Callable[[float], None]
 
@@ -205,7 +205,7 @@ def _vehicle(cfg: Config, plant: Plant, link: _Wire, lockstep: bool) -> PlantVeh
     """The SITL's vehicle (``qst-mav sitl --armed``, lockstep without a link model), its t = 0
     sample out, then asked for the daemon's rates (``link.*_rate_hz``; IMU 0 = the vehicle's
     default) as ``qst-mav run``'s handshake does."""
-    from sitl.params import plant_params
+    from qst_mav.sitl.params import plant_params
 
     sc, lc = cfg.sensors, cfg.link
     v = PlantVehicle(
@@ -269,7 +269,7 @@ def run(
     from ``cfg``. ``link`` puts :mod:`.netem`'s loss, delay and jitter between the two; without
     it every message arrives at once, as in lockstep.
     """
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
     root = np.random.default_rng(seed)
     vcfg = plant_cfg if plant_cfg is not None else cfg

@@ -1,7 +1,7 @@
 """The MAVLink transport: the SITL in lockstep over UDP, flown by the real daemon.
 
 ``qst-mav sitl --lockstep --armed --log truth.csv`` is started with
-:class:`sitl.harness.SitlProcess` and ``qst-mav run --arm --log DIR --summary`` as a second
+:class:`qst_mav.sitl.process.SitlProcess` and ``qst-mav run --arm --log DIR --summary`` as a second
 subprocess against it, exactly as a user would run them. The trace joins the daemon's
 ``cycles.csv`` (reference, commanded torque, sliding variable, saturation) with the SITL's
 ground-truth log (true attitude and rates, applied torque, voltages, disturbance) on vehicle
@@ -26,12 +26,12 @@ import numpy.typing as npt
 
 from qst_mav.experiments.inprocess import RunResult
 from qst_mav.experiments.trace import Trace
+from qst_mav.types import FloatArray
 
 if TYPE_CHECKING:
     from qst_mav.config import Config
     from qst_mav.experiments.runner import RunRequest
 
-FloatArray = npt.NDArray[np.float64]
 POLL_S = 0.2
 START_TIMEOUT_S = 30.0
 LOCKSTEP_TIMEOUT_S = 30.0
@@ -87,7 +87,7 @@ def _cols(header: list[str], data: FloatArray, names: tuple[str, ...], path: Pat
 def initial_truth(cfg: Config, q0: tuple[float, ...], seed: int) -> dict[str, tuple[float, ...]]:
     """The plant's state at t = 0, which the ground-truth log (one row per step, after the
     step) has no row for: built by the plant itself, armed as the SITL arms it."""
-    from sitl.plant import Plant
+    from qst_mav.sitl.plant import Plant
 
     p = Plant.from_config(cfg, np.random.default_rng(seed))
     p.set_state((q0[0], q0[1], q0[2], q0[3]), cfg.plant.initial_rate_rad_s)
@@ -99,6 +99,40 @@ def initial_truth(cfg: Config, q0: tuple[float, ...], seed: int) -> dict[str, tu
         "v": p.voltages_v,
         "d": p.disturbance_nm,
     }
+
+
+class _TruthRows:
+    """The ground-truth log's rows looked up by plant step, for each logged control cycle;
+    step 0 may be missing from the log (the initial state is known)."""
+
+    def __init__(
+        self,
+        header: list[str],
+        data: FloatArray,
+        path: Path,
+        steps: npt.NDArray[np.int64],
+        cycle_steps: npt.NDArray[np.int64],
+        step_s: float,
+        init: dict[str, tuple[float, ...]],
+    ) -> None:
+        self.header, self.data, self.path = header, data, path
+        self.pos = {int(v): i for i, v in enumerate(steps)}
+        self.k, self.step_s, self.init = cycle_steps, step_s, init
+
+    def at_cycles(self, names: tuple[str, ...], key: str) -> FloatArray:
+        block = _cols(self.header, self.data, names, self.path)
+        out = np.empty((len(self.k), len(names)))
+        for j, kk in enumerate(self.k):
+            i = self.pos.get(int(kk))
+            if i is not None:
+                out[j] = block[i]
+            elif kk == 0:
+                out[j] = self.init[key]
+            else:
+                raise _transport_error(
+                    f"{self.path}: no ground-truth row for t = {kk * self.step_s:.3f} s"
+                )
+        return out
 
 
 def join_logs(
@@ -129,24 +163,9 @@ def join_logs(
         raise _transport_error(f"{cycles_csv}: no control cycle was logged")
     k = np.round((t + plant_minus_vehicle_s) / step).astype(np.int64)
     tk = np.round(_cols(th, td, ("t_s",), truth_csv)[:, 0] / step).astype(np.int64)
-    pos = {int(v): i for i, v in enumerate(tk)}
     init = initial_truth(cfg, initial_q, seed)
-
-    def truth(names: tuple[str, ...], key: str) -> FloatArray:
-        block = _cols(th, td, names, truth_csv)
-        out = np.empty((len(k), len(names)))
-        for j, kk in enumerate(k):
-            i = pos.get(int(kk))
-            if i is not None:
-                out[j] = block[i]
-            elif kk == 0:
-                out[j] = init[key]
-            else:
-                raise _transport_error(
-                    f"{truth_csv}: no ground-truth row for t = {kk * step:.3f} s"
-                )
-        return out
-
+    rows = _TruthRows(th, td, truth_csv, tk, k, step, init)
+    truth = rows.at_cycles
     sat_mask = _cols(ch, cd, ("sat_mask",), cycles_csv)[:, 0].astype(np.int64)
     has_volts = cfg.actuators.kind in ("quanser", "rotor")
     return Trace(
@@ -227,7 +246,7 @@ def _daemon_subprocess(
 def run(req: RunRequest, progress: Callable[[float], None]) -> RunResult:
     """Fly one run over MAVLink (see the module docstring); raw logs in
     ``work_dir/mavlink-CONTROLLER/``."""
-    from sitl.harness import SitlError, SitlProcess
+    from qst_mav.sitl.process import SitlError, SitlProcess
 
     work = req.work_dir / f"mavlink-{req.controller}"
     work.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """The simulated vehicle: a plant behind :class:`~qst_mav.vehicle.core.VehicleCore`, with no I/O.
 
-The SITL (:mod:`sitl.vehicle`, UDP) and the in-process transport
+The SITL (:mod:`qst_mav.sitl.vehicle`, UDP) and the in-process transport
 (:mod:`qst_mav.experiments.inprocess`, no sockets) both drive this one object, so they make the
 same random draws in the same order and the same decisions at the same steps by construction.
 
@@ -46,7 +46,7 @@ SIM_STATE_DEFAULT_S = 0.02  # 50 Hz, as ATTITUDE
 
 
 class Plant(Protocol):
-    """What the vehicle needs of ``sitl.plant.Plant``."""
+    """What the vehicle needs of ``qst_mav.sitl.plant.Plant``."""
 
     step_s: float
     authority_nm: tuple[float, float, float]
