@@ -283,6 +283,7 @@ HOSTILE = [
     (REQUEST, (1.5,)),
     (SET_MODE, (1, math.nan)),
     (SET_MODE, (300, MODE_MANUAL)),
+    (SET_MODE, (1, 6, math.nan)),
 ]
 
 
@@ -337,11 +338,14 @@ def test_offboard_is_refused_without_setpoints(peer: Peer) -> None:
     ack = peer.command(SET_MODE, 1, MODE_OFFBOARD)
     assert ack is not None and ack.result == DENIED
     assert peer.wait_for(_text("offboard refused")) is not None
+    assert peer.command(SET_MODE, 1, 6).result == DENIED  # PX4's form: main mode 6
     assert peer.command(SET_MODE, 1, 7 << 16).result == DENIED  # a mode this vehicle lacks
+    assert peer.command(SET_MODE, 1, 7).result == DENIED
     peer.send(peer.mav.set_mode_encode(1, 1, MODE_OFFBOARD))  # the SET_MODE message too
     ack = peer.wait_for(_type("COMMAND_ACK"))
     assert ack is not None and (ack.command, ack.result) == (SET_MODE, DENIED)
     assert peer.command(SET_MODE, 1, MODE_MANUAL).result == ACCEPTED
+    assert peer.command(SET_MODE, 1, 1).result == ACCEPTED  # MANUAL in PX4's form
 
 
 def test_arming_is_refused_with_a_reason_when_a_check_fails(peer: Peer) -> None:
@@ -360,7 +364,8 @@ def test_offboard_while_setpoints_stream_then_loss_then_disarm(peer: Peer) -> No
     assert peer.wait_for(_type("PARAM_VALUE")) is not None
     assert peer.command(ARM, 1.0).result == ACCEPTED
     peer.answer(0.5)
-    mode = peer.mav.command_long_encode(1, 1, SET_MODE, 0, 1, MODE_OFFBOARD, 0, 0, 0, 0, 0)
+    # PX4's form (MAVSDK's Offboard.start): param2 is the main mode, 6 = OFFBOARD
+    mode = peer.mav.command_long_encode(1, 1, SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
     peer.send(mode)
     ack = peer.answer(2.0, lambda m: _type("COMMAND_ACK")(m) and m.command == SET_MODE)
     assert ack is not None and ack.result == ACCEPTED
@@ -371,3 +376,18 @@ def test_offboard_while_setpoints_stream_then_loss_then_disarm(peer: Peer) -> No
     assert st is not None and "offboard lost" in st.text
     hb = peer.wait_for(_type("HEARTBEAT"))
     assert hb is not None and not hb.base_mode & 128 and hb.custom_mode == MODE_MANUAL
+
+
+def test_the_simulators_stream_sim_state_with_the_true_attitude(peer: Peer) -> None:
+    """SIM_STATE (what PX4's and ArduPilot's SITLs send) is the plant's truth: a unit
+    quaternion within the sensors' error (noise, encoder quantization) of the measured one."""
+    if isinstance(peer, BridgePeer):
+        pytest.skip("a rig has no ground truth to send")
+    sim = peer.wait_for(_type("SIM_STATE"))
+    att = peer.wait_for(_type("ATTITUDE_QUATERNION"))
+    assert sim is not None and att is not None
+    q = (sim.q1, sim.q2, sim.q3, sim.q4)
+    assert math.isclose(math.fsum(x * x for x in q), 1.0, abs_tol=1e-6)
+    dot = abs(sum(a * b for a, b in zip(q, (att.q1, att.q2, att.q3, att.q4), strict=True)))
+    assert math.degrees(2.0 * math.acos(min(1.0, dot))) < 1.0
+    assert all(math.isfinite(v) for v in (sim.xgyro, sim.ygyro, sim.zgyro))

@@ -97,8 +97,12 @@ class CommandHandler:
         self.core.send_now(MSG_AUTOPILOT_VERSION, t)
 
     def _set_mode(self, m: Any, t: float) -> None:
-        mode = mavcmd.custom_mode(m.param2)
-        if mode is None or mavcmd.whole(m.param1, 0, 255) is None:
+        """MAV_CMD_DO_SET_MODE as PX4 reads it: param2 the main mode (6 = OFFBOARD), param3 the
+        sub mode; a param2 of 256 or more is taken as the whole custom mode (HEARTBEAT's)."""
+        main = mavcmd.custom_mode(m.param2)
+        sub = mavcmd.whole(m.param3, 0, 255)
+        if main is None or sub is None or mavcmd.whole(m.param1, 0, 255) is None:
             self.deny(m)
-        else:
-            self.ack(m, self.core.set_mode(mode, t))
+            return
+        mode = main if main > 255 else (main << 16) | (sub << 24)
+        self.ack(m, self.core.set_mode(mode, t))
