@@ -128,3 +128,49 @@ def test_sim_state_is_the_plants_truth_and_draws_no_noise():
     a = [m.to_dict() for m, _, _ in out if m.get_msgId() != MSG_SIM_STATE]
     b = [m.to_dict() for m, _, _ in quiet]
     assert a == b and len(a) > 100
+
+
+def test_streaming_counts_setpoints_heard_but_not_applied():
+    """Lockstep (a stamp that answers no sample) or age can keep a setpoint from the motors;
+    it still shows the companion streams (MAVSDK's Offboard.start after set_actuator_control)."""
+    o = Offboard(LOSS_S, DISARM_S)
+    o.heard(3.0)
+    assert o.request(MODE_OFFBOARD, 3.4) is None  # within 0.5 s: PX4's "more than 2 Hz"
+    o = Offboard(LOSS_S, DISARM_S)
+    o.heard(3.0)
+    assert o.request(MODE_OFFBOARD, 3.6) is not None
+
+
+def _core(results: list) -> PlantVehicle:
+    cfg = config.load(CONFIGS / "free_body.toml")
+    plant = Plant.from_config(cfg, np.random.default_rng(0))
+    sc = cfg.sensors
+    v = PlantVehicle(
+        plant, lambda m, d: results.append(m), gyro=sc.gyro,
+        attitude_rate_hz=sc.attitude_rate_hz, imu_rate_hz=sc.imu_rate_hz, offboard_loss_s=0.1,
+    )  # fmt: skip
+    v.emit_due()
+    return v
+
+
+def test_an_offboard_request_waits_briefly_for_the_first_setpoint():
+    """Request first, setpoint 0.1 s later: ACCEPTED then; with no setpoint: DENIED after
+    REQUEST_WAIT_S, with the reason after the ACK."""
+    out: list = []
+    v = _core(out)
+    v.set_mode(MODE_OFFBOARD, v.plant.t_s, out.append)
+    for _ in range(100):
+        v.step()
+    assert out[-1] != mavlink.MAV_RESULT_ACCEPTED and v.offboard.mode == MODE_MANUAL
+    sp = v.mav.set_actuator_control_target_encode(0, 0, 1, 1, [0.0] * 8)
+    v.on_message(sp, v.plant.t_s)
+    assert mavlink.MAV_RESULT_ACCEPTED in out and v.offboard.mode == MODE_OFFBOARD
+    out.clear()
+    v = _core(out)
+    v.set_mode(MODE_OFFBOARD, v.plant.t_s, out.append)
+    for _ in range(300):
+        v.step()
+    i = out.index(mavlink.MAV_RESULT_DENIED)
+    texts = [m.text for m in out[i:] if hasattr(m, "get_type") and m.get_type() == "STATUSTEXT"]
+    assert "offboard refused: no setpoints" in texts
+    assert v.counters.mode_refused == 1

@@ -46,7 +46,7 @@ from qst_mav.bridge.rig import SAFE_VOLTAGES, EncoderReading, Rig, Volts4
 from qst_mav.config import Config, ConfigError, actuator_torque_authority
 from qst_mav.signing import Signing
 from qst_mav.vehicle.commands import ACCEPTED, UNSUPPORTED
-from qst_mav.vehicle.core import VehicleCore
+from qst_mav.vehicle.core import Answer, VehicleCore
 from qst_mav.vehicle.protocol import COMPONENT_ID, MSG_AUTOPILOT_VERSION, SYSTEM_ID
 
 __all__ = ["COMPONENT_ID", "SYSTEM_ID", "BridgeStats", "BridgeVehicle"]
@@ -61,7 +61,6 @@ MAX_AGES = 1 << 20  # latency samples kept (8 MiB; over an hour at 250 Hz)
 
 Send = Callable[[bytes, bool], object]
 Log = Callable[[str, str], None]  # (level, text)
-Answer = Callable[[int], None]
 
 
 @dataclass
@@ -324,6 +323,8 @@ class BridgeVehicle(VehicleCore):
         return age_s if -0.002 <= age_s <= self.watchdog_s else None
 
     def on_setpoint(self, m: mavlink2.MAVLink_message, now_s: float) -> None:
+        if m.group_mlx == 0 and all(-1.0 <= c <= 1.0 for c in m.controls[:3]):
+            self.setpoint_heard(now_s)  # streaming, even if too old to apply
         age_s = self._command_age_s(m, now_s)
         if age_s is None:
             self.stats.commands_rejected += 1

@@ -105,4 +105,4 @@ class CommandHandler:
             self.deny(m)
             return
         mode = main if main > 255 else (main << 16) | (sub << 24)
-        self.ack(m, self.core.set_mode(mode, t))
+        self.core.set_mode(mode, t, lambda r: self.ack(m, r))

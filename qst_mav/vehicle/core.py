@@ -31,6 +31,7 @@ from qst_mav.vehicle.counters import Counters
 from qst_mav.vehicle.params import Param, ParamServer
 from qst_mav.vehicle.protocol import (
     COMPONENT_ID,
+    MODE_OFFBOARD,
     MSG_ATTITUDE_QUATERNION,
     PARAM_MESSAGES,
     SEVERITY,
@@ -39,6 +40,7 @@ from qst_mav.vehicle.protocol import (
 
 Send = Callable[[Any, bool], object]  # (message, droppable)
 Log = Callable[[str, str], None]  # (severity name, text)
+Answer = Callable[[int], None]  # a command's COMMAND_ACK, given the result
 
 _M = mavlink
 _COMMANDS = (_M.MAVLINK_MSG_ID_COMMAND_LONG, _M.MAVLINK_MSG_ID_COMMAND_INT)
@@ -69,6 +71,7 @@ class VehicleCore:
         self.offboard = ob.Offboard(offboard_loss_s, disarm_s, auto_offboard=auto_offboard)
         self._loss_hi_s = loss_hi_s
         self._held: list[tuple[str, str, str]] | None = None  # events held behind an ACK
+        self._pending_mode: tuple[float, Answer] | None = None  # OFFBOARD awaiting a setpoint
         self.commands = CommandHandler(self)
         self.params = ParamServer(self.param_table(), self.mav, self.emit)
 
@@ -177,14 +180,13 @@ class VehicleCore:
 
     def _set_mode_message(self, m: Any, t: float) -> None:
         # SET_MODE has no answer of its own; PX4 acknowledges it as MAV_CMD_DO_SET_MODE.
-        def handle() -> None:
-            result = self.set_mode(int(m.custom_mode), t)
+        def answer(result: int) -> None:
             ack = self.mav.command_ack_encode(
                 _M.MAV_CMD_DO_SET_MODE, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()
             )
             self.emit(ack)
 
-        self.answering(handle)
+        self.answering(lambda: self.set_mode(int(m.custom_mode), t, answer))
 
     # ---- arming, modes, the failsafe ----
 
@@ -223,16 +225,41 @@ class VehicleCore:
         if was:
             self.event("info", reason)
 
-    def set_mode(self, mode: int, t: float) -> int:
+    def set_mode(self, mode: int, t: float, answer: Answer) -> None:
+        """Switch mode; ``answer`` gets the result. OFFBOARD asked for just before the first
+        setpoint (MAVSDK sends ``Offboard.start`` right behind ``set_*``, and the two may
+        cross) waits up to :data:`~.offboard.REQUEST_WAIT_S` of vehicle time for one."""
         why = self.offboard.request(mode, t)
         if why is None:
-            return ACCEPTED
+            answer(ACCEPTED)
+        elif mode == MODE_OFFBOARD:
+            if self._pending_mode is not None:
+                self._refuse_mode(self._pending_mode[1], why)
+            self._pending_mode = (t + ob.REQUEST_WAIT_S, answer)
+        else:
+            self._refuse_mode(answer, why)
+
+    def _refuse_mode(self, answer: Answer, why: str) -> None:
         self.counters.mode_refused += 1
+        answer(DENIED)
         self.event("warning", why)
-        return DENIED
+
+    def setpoint_heard(self, t: float) -> None:
+        """A well-formed setpoint arrived: the companion streams; a waiting OFFBOARD request
+        is granted."""
+        self.offboard.heard(t)
+        pending = self._pending_mode
+        if pending is not None and self.offboard.request(MODE_OFFBOARD, t) is None:
+            self._pending_mode = None
+            pending[1](ACCEPTED)
 
     def check_offboard(self, t: float) -> None:
-        """Once per vehicle step: zero torque on offboard loss, disarm when it lasts."""
+        """Once per vehicle step: zero torque on offboard loss, disarm when it lasts; an
+        OFFBOARD request that saw no setpoint in time is refused."""
+        pending = self._pending_mode
+        if pending is not None and t >= pending[0]:
+            self._pending_mode = None
+            self._refuse_mode(pending[1], "offboard refused: no setpoints")
         what = self.offboard.check(t, self.armed)
         if what == ob.LOST:
             self.counters.offboard_losses += 1

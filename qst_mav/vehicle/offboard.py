@@ -2,10 +2,13 @@
 
 * MANUAL (the mode at boot): no pilot behind this vehicle, so no torque of its own.
 * OFFBOARD: the companion's setpoints drive the motors. As in PX4, it is entered only while
-  setpoints stream (one valid setpoint within the last ``loss_s``); a request without them is
-  refused (MAV_RESULT_DENIED). With ``auto_offboard`` (the default, so that a companion that
-  never sets a mode, such as ``qst-mav run``, still flies) the first setpoint applied while
-  armed enters OFFBOARD by itself; without it setpoints move the motors only in OFFBOARD.
+  setpoints stream (PX4: at more than 2 Hz; here one well-formed setpoint within the last
+  :data:`STREAM_WINDOW_S`, or ``loss_s`` if longer, counted even when lockstep or its age keeps
+  it from the motors); a request without them waits :data:`REQUEST_WAIT_S` for one (a client
+  may send the request right behind its first setpoint), then is refused (MAV_RESULT_DENIED).
+  With ``auto_offboard`` (the default, so that a companion that never sets a mode, such as
+  ``qst-mav run``, still flies) the first setpoint applied while armed enters OFFBOARD by
+  itself; without it setpoints move the motors only in OFFBOARD.
 * Offboard loss: armed and no valid setpoint for ``loss_s`` (COM_OF_LOSS_T) -> zero torque and
   back to MANUAL; lost for a further ``disarm_s`` (QST_OBL_DISARM; 0 = never) -> disarm, as
   PX4's failsafe does, once setpoints had flown since arming (a vehicle armed before its
@@ -16,6 +19,8 @@ from __future__ import annotations
 
 from qst_mav.vehicle.protocol import MODE_MANUAL, MODE_NAMES, MODE_OFFBOARD
 
+REQUEST_WAIT_S = 0.25  # an OFFBOARD request waits this long for a first setpoint
+STREAM_WINDOW_S = 0.5  # "streaming": PX4 asks for setpoints at more than 2 Hz
 DEFAULT_DISARM_S = 2.0  # QST_OBL_DISARM: over the daemon's stale coast (0.5 s), under 5 s
 MAX_DISARM_S = 600.0
 
@@ -33,7 +38,7 @@ class Offboard:
         self.disarm_s = disarm_s
         self.auto_offboard = auto_offboard
         self.mode = MODE_MANUAL
-        self.last_setpoint_t: float | None = None  # any valid setpoint, armed or not
+        self.last_setpoint_t: float | None = None  # any well-formed setpoint, armed or not
         self._ref_t = 0.0  # the loss timer's start: arming or the last setpoint
         self.lost = False
         self._lost_t = 0.0
@@ -50,7 +55,11 @@ class Offboard:
 
     def streaming(self, t: float) -> bool:
         last = self.last_setpoint_t
-        return last is not None and t - last <= self.loss_s
+        return last is not None and t - last <= max(self.loss_s, STREAM_WINDOW_S)
+
+    def heard(self, t: float) -> None:
+        """A well-formed setpoint arrived (applied or not): the companion is streaming."""
+        self.last_setpoint_t = t
 
     def setpoint(self, t: float, armed: bool) -> tuple[bool, bool]:
         """A valid setpoint at ``t``: (apply it, offboard regained)."""

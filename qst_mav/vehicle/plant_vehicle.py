@@ -147,6 +147,9 @@ class PlantVehicle(VehicleCore):
             return
         u = m.controls
         c3 = (u[0], u[1], u[2])
+        ok = all(-1.0 <= v <= 1.0 for v in c3)  # False for NaN
+        if ok:
+            self.setpoint_heard(t)
         if self.lockstep:
             ms = m.time_usec // 1000
             if ms == self.att_ms_sent:
@@ -154,7 +157,7 @@ class PlantVehicle(VehicleCore):
             elif self.armed:
                 c.lockstep_mismatch += 1
                 return
-        if not all(-1.0 <= v <= 1.0 for v in c3):  # False for NaN
+        if not ok:
             c.rejected_controls += 1
             return
         apply, regained = self.offboard.setpoint(t, self.armed)
