@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, str] = {
     "estimator": "rate estimators on the SITL plant: RMS error, lag, cost, with and without gyro",
     "monitor": "qst-mav monitor: msgs/s taken in with the dashboard drawing",
     "discretizations": "explicit, implicit, proper STA on the rig: settling, TV, saturation",
+    "sta_noise": "comparison runs with one change each: steady error, torque TV, s RMS",
 }
 
 

@@ -73,6 +73,15 @@ lag's mean output over the interval, ``a_bar = z_{k-1} + (a_{k-1} - z_{k-1}) (T_
 (1 - exp(-h / T_m))``, a the lag's state (``lag``; in z units, the feed-forward's own lag
 neglected)                                                                            (P3')
 
+The first difference in (P3) passes the noise of s with gain 1 / h per sample (3 at the
+Nyquist frequency against 1 at DC), and p^ must not be faster than the actuator can cancel
+anyway; so the controller may low-pass it (``perturbation_filter_s`` = T_p, the designer's
+T_p = T_m + h / 2), with DC gain 1 so a constant p is still reconstructed exactly::
+
+    p~_k = p~_{k-1} + alpha (p^_k - p~_{k-1}),   alpha = 1 - exp(-h / T_p)            (P3f)
+
+and p~ takes the place of p^ below (:func:`proper_step_p`; T_p = 0 is (P3) itself).
+
 Substituting (P2) into (P1) with x1_{k+1} = sigma::
 
     (1 + h k3 + h^2 k4) sigma + h k1 |sigma|^(1/2) sign(sigma) + h^2 k2 sign(sigma) = w   (P4)
@@ -97,8 +106,13 @@ Properties (each checked in tests/test_sta_proper.py):
   to within L h from the last one).
 - No discretization chattering: the same monotone closed form as (I).
 
-The price is in (P3): p^ is a first difference of the measured s, so noise in s also reaches
-z through p^. Measured on the rig model (docs/EXPERIMENTS.md, "Discretizations compared";
+Where the noise goes (measured: docs/STA_NOISE.md). The step makes the predicted s equal
+sigma, so ``z = (sigma - s) / h - p^`` exactly: where sigma is pressed to 0 (case 1, and where
+k1 |sigma|^(1/2) dominates b sigma) it is deadbeat, gain 1 / h on s and on its first
+difference; on the rig the sign integral's switching (h k2 a step) with the motor lag and the
+hold is the larger part of the torque activity at rest, even with ideal sensors. The price is
+in (P3): p^ is a first difference of the measured s, so noise in s also reaches z through p^
+(hence P3f). Measured on the rig model (docs/EXPERIMENTS.md, "Discretizations compared";
 ``qst-mav bench discretizations``), tuned gains, 0.1 N m on every axis: implicit 0.71 deg,
 proper 0.07 deg (the offset gone, the rest encoder noise), torque total variation over 20 s
 71-96 against 84-110 N m. Most of the noise enters through k1 |s|^(1/2) (local gain k1 / (2
@@ -193,24 +207,13 @@ def implicit_step(
     anti_windup: bool = True,
     nu_max: float = INF,
 ) -> tuple[float, float, bool]:
-    """Closed-form implicit STA step (three cases above): (z applied, nu_{k+1}, saturated)."""
-    w = s + h * nu
-    b = h * h * k2
-    if w > b:
-        c = w - b
-        hk1 = h * k1
-        r = 2.0 * c / (hk1 + math.sqrt(hk1 * hk1 + 4.0 * c))
-        nu_next = nu - h * k2
-        z = -k1 * r + nu_next
-    elif w < -b:
-        c = -w - b
-        hk1 = h * k1
-        r = 2.0 * c / (hk1 + math.sqrt(hk1 * hk1 + 4.0 * c))
-        nu_next = nu + h * k2
-        z = k1 * r + nu_next
-    else:
-        nu_next = -s / h
-        z = nu_next
+    """Closed-form implicit STA step (three cases above): (z applied, nu_{k+1}, saturated).
+
+    Unsaturated, (I) is (P4) with p^ = 0 and k3 = k4 = 0, so the same :func:`_solve` gives it."""
+    g = h * k2
+    _, root, sg = _solve(s / h + nu, 1.0 / h, k1, g)
+    nu_next = nu - g * sg  # case 1: nu - (s / h + nu) = -s / h
+    z = -root + nu_next
     sat = False
     if z > z_hi or z < z_lo:
         sat = True
@@ -220,9 +223,9 @@ def implicit_step(
         # integral's direction (sign(0) = 0 in the measure-zero case s+ = 0 exactly).
         sp = s + h * z
         if sp > 0.0:
-            nu_next = nu - h * k2
+            nu_next = nu - g
         elif sp < 0.0:
-            nu_next = nu + h * k2
+            nu_next = nu + g
         else:
             nu_next = nu
         if anti_windup and ((high and nu_next > nu) or (not high and nu_next < nu)):
@@ -269,6 +272,25 @@ def proper_step(
     actuator lag); pass ``s_prev = s``, ``a_prev = 0`` on the first step (no perturbation
     estimate yet). Returns (z applied, nu_{k+1}, saturated)."""
     p_hat = (s - s_prev) / h - a_prev  # (P3)
+    return proper_step_p(s, nu, p_hat, k1, k2, h, z_lo, z_hi, anti_windup, nu_max, k3, k4)
+
+
+def proper_step_p(
+    s: float,
+    nu: float,
+    p_hat: float,
+    k1: float,
+    k2: float,
+    h: float,
+    z_lo: float = -INF,
+    z_hi: float = INF,
+    anti_windup: bool = True,
+    nu_max: float = INF,
+    k3: float = 0.0,
+    k4: float = 0.0,
+) -> tuple[float, float, bool]:
+    """:func:`proper_step` given the perturbation estimate ``p_hat`` itself ((P3), or its
+    low-passed form (P3f)): (P4)-(P5) and (C). Returns (z applied, nu_{k+1}, saturated)."""
     g = h * k2
     sigma, root, sg = _solve(s / h + nu + p_hat, 1.0 / h + k3 + h * k4, k1, g)  # (P4)
     nu_next = nu - g * sg - h * k4 * sigma  # (P5)
