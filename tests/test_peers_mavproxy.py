@@ -36,7 +36,9 @@ from qst_mav.testing.mavclient import MavClient
 pytestmark = pytest.mark.slow
 
 PAPER_Q0 = "0.96,0.2,0.2,-0.1"
-PARAMS = {"COM_OF_LOSS_T", "QST_DIST_X", "QST_DIST_Y", "QST_DIST_Z", "QST_ATT_NOISE"}
+PARAMS = {
+    "COM_OF_LOSS_T", "QST_DIST_X", "QST_DIST_Y", "QST_DIST_Z", "QST_ATT_NOISE", "QST_OBL_DISARM",
+}  # fmt: skip
 
 
 class MavProxy:
@@ -220,8 +222,8 @@ def test_mavproxy_fetches_the_parameters_and_param_set_changes_the_plant(tmp_pat
             tmp_path, f"udpout:{sitl.host}:{sitl.port}", [f"udpin:127.0.0.1:{mp_out}"], shell=True
         ) as mp,
     ):
-        mp.wait_for("Received 5 parameters", 40.0)
-        mp.wait_for("Saved 5 parameters", 5.0)
+        mp.wait_for(f"Received {len(PARAMS)} parameters", 40.0)
+        mp.wait_for(f"Saved {len(PARAMS)} parameters", 5.0)
         got = _param_lines(mp.state / "mav.parm")
         assert set(got) == PARAMS
         assert got["QST_DIST_Y"] == 0.0 and got["COM_OF_LOSS_T"] > 0.0
