@@ -191,8 +191,8 @@ class VehicleCore:
     # ---- arming, modes, the failsafe ----
 
     def arm(self, t: float, answer: Callable[[int], None] | None = None) -> int:
-        """Arm if every pre-arm check passes; else MAV_RESULT_DENIED with the reason said
-        (STATUSTEXT, then the result). ``answer`` (the COMMAND_ACK) goes out before "armed"."""
+        """Arm if every pre-arm check passes; else MAV_RESULT_DENIED with the reason in a
+        STATUSTEXT. ``answer`` (the COMMAND_ACK) goes out first, the STATUSTEXT after it."""
         if self.armed:
             result = ACCEPTED
         elif failures := self.prearm_failures(t):
