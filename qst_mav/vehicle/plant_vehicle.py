@@ -49,8 +49,9 @@ class Plant(Protocol):
     """What the vehicle needs of ``qst_mav.sitl.plant.Plant``."""
 
     step_s: float
-    authority_nm: tuple[float, float, float]
 
+    @property
+    def authority_nm(self) -> tuple[float, float, float]: ...
     @property
     def t_s(self) -> float: ...
     @property
