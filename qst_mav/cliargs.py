@@ -17,6 +17,7 @@ run it was meant to record.
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import socket
@@ -24,7 +25,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from qst_mav.errors import QstMavError
+from qst_mav import quat
+from qst_mav.errors import LinkError, QstMavError
+from qst_mav.signing import Signing, open_signing
+from qst_mav.types import Quat
 
 
 class UsageError(QstMavError, ValueError):
@@ -296,3 +300,38 @@ def seed(value: int, what: str = "--seed") -> int:
     if value < 0:
         raise UsageError(f"{what} must be >= 0, got {value}")
     return value
+
+
+def floats(s: str, n: int, what: str) -> list[float]:
+    """``n`` finite comma-separated numbers, or a UsageError naming ``what``."""
+    try:
+        vals = [float(v) for v in s.split(",")]
+    except ValueError:
+        raise UsageError(f"{what}: {s!r} is not {n} comma-separated numbers") from None
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise UsageError(f"{what}: {s!r} is not {n} finite comma-separated numbers")
+    return vals
+
+
+def initial_attitude(args: argparse.Namespace) -> Quat | None:
+    """``--initial-attitude W,X,Y,Z`` (normalized) or ``--initial-euler-deg R,P,Y``, or None."""
+    if args.initial_attitude:
+        w, x, y, z = floats(args.initial_attitude, 4, "--initial-attitude")
+        try:
+            return quat.normalize((w, x, y, z))
+        except quat.QuaternionError as exc:
+            raise UsageError(f"--initial-attitude: {exc}") from None
+    if args.initial_euler_deg:
+        r, p, y = floats(args.initial_euler_deg, 3, "--initial-euler-deg")
+        return quat.from_euler(math.radians(r), math.radians(p), math.radians(y))
+    return None
+
+
+def signing(path: str, role: str) -> Signing:
+    """The MAVLink 2 signing of ``--signing-key`` (docs/ARCHITECTURE.md, Signing): the
+    daemon's key derivation and the stream timestamps kept next to the key for ``role``,
+    with an error as a usage error."""
+    try:
+        return open_signing(path, role)
+    except LinkError as exc:
+        raise UsageError(f"--signing-key: {exc}") from None

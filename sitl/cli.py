@@ -18,13 +18,11 @@ from types import FrameType
 
 import numpy as np
 
-from qst_mav import cliargs, config, quat
+from qst_mav import cliargs, config
 from qst_mav.cliargs import UsageError
-from qst_mav.errors import LinkError
-from qst_mav.quat import Quat
-from qst_mav.signing import Signing, open_signing
 from qst_mav.sitl.plant import Plant
-from qst_mav.sitl.vehicle import GroundTruthLog, LockstepTimeoutError, Vehicle
+from qst_mav.sitl.plant.truth_log import GroundTruthLog
+from qst_mav.sitl.vehicle import LockstepTimeoutError, Vehicle
 
 DEFAULT_LISTEN = "127.0.0.1:14560"
 # Where PX4 SITL streams without being asked: a ground station (QGroundControl, MAVProxy) on
@@ -92,39 +90,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _floats(s: str, n: int, what: str) -> list[float]:
-    try:
-        vals = [float(v) for v in s.split(",")]
-    except ValueError:
-        raise UsageError(f"{what}: {s!r} is not {n} comma-separated numbers") from None
-    if len(vals) != n or not all(math.isfinite(v) for v in vals):
-        raise UsageError(f"{what}: {s!r} is not {n} finite comma-separated numbers")
-    return vals
-
-
-def initial_attitude(args: argparse.Namespace) -> Quat | None:
-    if args.initial_attitude:
-        w, x, y, z = _floats(args.initial_attitude, 4, "--initial-attitude")
-        try:
-            return quat.normalize((w, x, y, z))
-        except quat.QuaternionError as exc:
-            raise UsageError(f"--initial-attitude: {exc}") from None
-    if args.initial_euler_deg:
-        r, p, y = _floats(args.initial_euler_deg, 3, "--initial-euler-deg")
-        return quat.from_euler(math.radians(r), math.radians(p), math.radians(y))
-    return None
-
-
-def load_signing_key(path: str, role: str) -> Signing:
-    """The MAVLink 2 signing of ``--signing-key`` (docs/ARCHITECTURE.md, Signing): the
-    daemon's key derivation and the stream timestamps kept next to the key for ``role``,
-    with an error as a usage error."""
-    try:
-        return open_signing(path, role)
-    except LinkError as exc:
-        raise UsageError(f"--signing-key: {exc}") from None
-
-
 def run(args: argparse.Namespace) -> int:
     try:
         return _run(args)
@@ -133,13 +98,26 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
 
+def _bind(listen: tuple[str, int], text: str) -> tuple[socket.socket, str, int]:
+    """The vehicle's UDP socket bound to ``listen`` (``text`` as the user wrote it)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.bind(listen)
+    except OSError as exc:
+        sock.close()
+        raise UsageError(f"cannot listen on {text}: {exc.strerror or exc}") from None
+    host, port = sock.getsockname()[:2]
+    return sock, host, port
+
+
 def _run(args: argparse.Namespace) -> int:
     cfg = config.load(args.config)
     listen = cliargs.resolve(args.listen, bind=True, what="--listen")
     outs = stream_outs([cliargs.resolve(o, what="--out") for o in args.out], args.px4_ports)
     cliargs.seed(args.seed)
-    q0 = initial_attitude(args)
-    key = load_signing_key(args.signing_key, "sitl") if args.signing_key else None
+    q0 = cliargs.initial_attitude(args)
+    key = cliargs.signing(args.signing_key, "sitl") if args.signing_key else None
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise UsageError(f"--duration must be a positive number of seconds, got {args.duration}")
     if not (args.lockstep_timeout > 0 and math.isfinite(args.lockstep_timeout)):
@@ -149,22 +127,12 @@ def _run(args: argparse.Namespace) -> int:
     if q0 is not None:
         plant.set_state(q0, plant.omega_rad_s)
 
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock, host, port = _bind(listen, args.listen)
     try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        sock.bind(listen)
+        log = GroundTruthLog(args.log) if args.log else None
     except OSError as exc:
         sock.close()
-        raise UsageError(f"cannot listen on {args.listen}: {exc.strerror or exc}") from None
-    host, port = sock.getsockname()[:2]
-
-    log = None
-    if args.log:
-        try:
-            log = GroundTruthLog(args.log)
-        except OSError as exc:
-            sock.close()
-            raise UsageError(f"--log: cannot write {args.log}: {exc.strerror or exc}") from None
+        raise UsageError(f"--log: cannot write {args.log}: {exc.strerror or exc}") from None
 
     vehicle = Vehicle(
         cfg,

@@ -47,7 +47,8 @@ from qst_mav.errors import QstMavError
 from qst_mav.framing import DatagramParsers
 from qst_mav.signing import Signing
 from qst_mav.sitl.params import plant_params
-from qst_mav.sitl.plant import LOG_COLUMNS, Plant
+from qst_mav.sitl.plant import Plant
+from qst_mav.sitl.plant.truth_log import GroundTruthLog
 from qst_mav.vehicle.counters import Counters
 from qst_mav.vehicle.plant_vehicle import PlantVehicle
 
@@ -61,35 +62,6 @@ RESEND_S = 0.2  # lockstep: resend the awaited sample this often while waiting
 
 class LockstepTimeoutError(QstMavError, RuntimeError):
     """The controller stopped answering in lockstep mode."""
-
-
-class GroundTruthLog:
-    """CSV of :data:`qst_mav.sitl.plant.LOG_COLUMNS`, one row per plant step, written in blocks."""
-
-    def __init__(self, path: str, block_rows: int = 2000) -> None:
-        self._f = open(path, "w", encoding="ascii", newline="")  # noqa: SIM115 (closed in close)
-        self._f.write(",".join(LOG_COLUMNS) + "\n")
-        self._rows: list[str] = []
-        self._fmt = ",".join(["%r"] * len(LOG_COLUMNS))  # repr: exact, reproducible floats
-        self._block = block_rows
-        self.rows_written = 0
-
-    def write(self, values: tuple[float | int, ...]) -> None:
-        self._rows.append(self._fmt % values)
-        if len(self._rows) >= self._block:
-            self.flush()
-
-    def flush(self) -> None:
-        if self._rows:
-            self._f.write("\n".join(self._rows) + "\n")
-            self.rows_written += len(self._rows)
-            self._rows.clear()
-        self._f.flush()
-
-    def close(self) -> None:
-        if not self._f.closed:
-            self.flush()
-            self._f.close()
 
 
 class _Fanout:

@@ -11,8 +11,8 @@ import pytest
 from support import CONFIGS
 from support import REPO as REPO_ROOT
 
-from qst_mav.bridge.cli import load_signing_key
 from qst_mav.cli import main
+from qst_mav.cliargs import signing as load_signing_key
 
 
 @pytest.fixture

@@ -19,16 +19,18 @@ import select
 import signal
 import sys
 import time
+from collections.abc import Callable
 from types import FrameType
 
 from qst_mav import cliargs, config
 from qst_mav.bridge.budget import BudgetError
-from qst_mav.bridge.rig import RIG_KINDS, RigError, open_rig
+from qst_mav.bridge.rig import RIG_KINDS, Rig, RigError, open_rig
 from qst_mav.bridge.serial_link import SerialLink
 from qst_mav.bridge.vehicle import BridgeVehicle
 from qst_mav.cliargs import UsageError
 from qst_mav.errors import LinkError
-from qst_mav.sitl.cli import initial_attitude, load_signing_key
+from qst_mav.signing import Signing
+from qst_mav.types import Quat
 
 DEFAULT_CONFIG = "quanser_3dof"
 
@@ -69,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
         return 1
 
 
-def _run(args: argparse.Namespace) -> int:
+def _checked(args: argparse.Namespace) -> tuple[config.Config, Quat | None, Signing | None]:
+    """The configuration, start attitude and signing, every argument checked before the
+    serial port or the rig is touched."""
     if args.config is None:
         from qst_mav.configfile import shipped_config
 
@@ -79,15 +83,25 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"--baud must be at least 1200, got {args.baud}")
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise UsageError(f"--duration must be a positive number of seconds, got {args.duration}")
-    q0 = initial_attitude(args)
+    q0 = cliargs.initial_attitude(args)
     if args.rig != "sim" and (q0 is not None or args.log):
         raise UsageError("--initial-attitude, --initial-euler-deg and --log are for --rig sim")
     cliargs.seed(args.seed)
     if args.log:
         cliargs.output_file(args.log, "--log")
-    key = load_signing_key(args.signing_key, "bridge") if args.signing_key else None
-    clock = time.monotonic
+    key = cliargs.signing(args.signing_key, "bridge") if args.signing_key else None
+    return cfg, q0, key
 
+
+def _open(
+    args: argparse.Namespace,
+    cfg: config.Config,
+    q0: Quat | None,
+    key: Signing | None,
+    clock: Callable[[], float],
+) -> tuple[SerialLink, Rig, BridgeVehicle, float]:
+    """The serial port, the rig and the vehicle on them; whatever opened is closed again if a
+    later one fails."""
     link = SerialLink(args.serial, args.baud)
     opts: dict[str, object] = {}
     if args.rig == "sim":
@@ -106,19 +120,66 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         vehicle = BridgeVehicle(
-            cfg,
-            rig,
-            link.queue,
-            baud=args.baud,
-            boot_s=boot,
-            signing_key=key,
-            log=log,
+            cfg, rig, link.queue, baud=args.baud, boot_s=boot, signing_key=key, log=log
         )
     except BaseException:
         rig.close()
         link.close()
         raise
+    return link, rig, vehicle, boot
 
+
+def _serve(
+    vehicle: BridgeVehicle,
+    link: SerialLink,
+    clock: Callable[[], float],
+    end: float | None,
+    stop: list[str],
+) -> None:
+    """The vehicle's loop: step it, send what it queued, read what came, until ``end`` or a
+    signal (``stop``)."""
+    vehicle.start(clock())
+    fd = link.fd
+    while not stop:
+        now = clock()
+        if end is not None and now >= end:
+            return
+        deadline = vehicle.step(now)
+        link.flush()
+        timeout = max(0.0, deadline - clock())
+        wfds = [fd] if link.pending else []
+        readable, _, _ = select.select([fd], wfds, [], timeout)
+        if readable:
+            data = link.read()
+            if data:
+                vehicle.on_bytes(data, clock())
+
+
+def _shutdown(vehicle: BridgeVehicle, link: SerialLink, rig: Rig, reason: str) -> int:
+    """Motors safe, queued frames out, ports closed, the stats line printed; 1 if stopping
+    itself failed."""
+    rc = 0
+    try:
+        vehicle.shutdown(reason)
+        vehicle.stats.tx_dropped += link.tx_dropped_frames
+        _drain(link, 0.2)
+    except (RigError, LinkError) as exc:
+        print(f"qst-mav bridge: error while stopping: {exc}", file=sys.stderr, flush=True)
+        rc = 1
+    finally:
+        rig.close()
+        link.close()
+    stats: dict[str, object] = {**vehicle.stats.as_dict(), **vehicle.latency_summary()}
+    stats["tx_bytes"] = link.tx_bytes
+    stats["rx_bytes"] = link.rx_bytes
+    print("bridge stats " + json.dumps(stats, sort_keys=True), flush=True)
+    return rc
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg, q0, key = _checked(args)
+    clock = time.monotonic
+    link, rig, vehicle, boot = _open(args, cfg, q0, key, clock)
     stop: list[str] = []
 
     def _stop(signum: int, frame: FrameType | None) -> None:
@@ -130,21 +191,7 @@ def _run(args: argparse.Namespace) -> int:
     rc = 0
     reason = "end of --duration"
     try:
-        vehicle.start(clock())
-        fd = link.fd
-        while not stop:
-            now = clock()
-            if end is not None and now >= end:
-                break
-            deadline = vehicle.step(now)
-            link.flush()
-            timeout = max(0.0, deadline - clock())
-            wfds = [fd] if link.pending else []
-            readable, _, _ = select.select([fd], wfds, [], timeout)
-            if readable:
-                data = link.read()
-                if data:
-                    vehicle.on_bytes(data, clock())
+        _serve(vehicle, link, clock, end, stop)
         if stop:
             reason = stop[0]
     except (RigError, LinkError) as exc:
@@ -153,21 +200,10 @@ def _run(args: argparse.Namespace) -> int:
         rc = 1
     finally:
         try:
-            vehicle.shutdown(reason)
-            vehicle.stats.tx_dropped += link.tx_dropped_frames
-            _drain(link, 0.2)
-        except (RigError, LinkError) as exc:
-            print(f"qst-mav bridge: error while stopping: {exc}", file=sys.stderr, flush=True)
-            rc = 1
+            rc = _shutdown(vehicle, link, rig, reason) or rc
         finally:
-            rig.close()
-            link.close()
             for s, h in old.items():
                 signal.signal(s, h)
-        stats: dict[str, object] = {**vehicle.stats.as_dict(), **vehicle.latency_summary()}
-        stats["tx_bytes"] = link.tx_bytes
-        stats["rx_bytes"] = link.rx_bytes
-        print("bridge stats " + json.dumps(stats, sort_keys=True), flush=True)
     return rc
 
 

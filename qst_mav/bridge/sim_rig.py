@@ -52,7 +52,7 @@ class SimRig:
         self._last_yaw: int | None = None
         self._log = None
         if log_path is not None:
-            from qst_mav.sitl.vehicle import GroundTruthLog
+            from qst_mav.sitl.plant.truth_log import GroundTruthLog
 
             try:
                 self._log = GroundTruthLog(log_path)
