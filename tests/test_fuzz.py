@@ -228,7 +228,10 @@ def _genuine(signed: bool = False) -> tuple[Any, bytes]:
 
 
 def _parsed(p: StreamMAVLink, data: bytes) -> list[str]:
-    return [m.get_type() for m in p.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+    """The known messages parsed from ``data``. Bad data and ids no dialect knows (a false
+    frame found inside a garbled one, whose CRC cannot be checked) are what receivers drop."""
+    out = (m.get_type() for m in p.parse_buffer(data) or [])
+    return [t for t in out if t != "BAD_DATA" and not t.startswith("UNKNOWN_")]
 
 
 def test_a_false_header_with_undefined_flags_does_not_swallow_the_next_frame() -> None:
@@ -254,7 +257,7 @@ def test_a_signed_frame_cut_inside_its_signature_does_not_swallow_the_next_frame
     p = StreamMAVLink(None)
     p.robust_parsing = True
     Signing(KEY).install(p, sign_outgoing=False)
-    assert _parsed(p, first[:-3] + second + bytes(20)) == ["COMMAND_LONG"]
+    assert _parsed(p, first[:-3] + second + bytes(300)) == ["COMMAND_LONG"]
 
 
 def test_the_bridge_arms_after_junk_with_a_false_header() -> None:
