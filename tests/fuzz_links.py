@@ -24,6 +24,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from qst_mav.control.factory import reference_from_config
+
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO / "tests") not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(REPO / "tests"))
@@ -188,7 +190,6 @@ class _DaemonRig:
 
     def __init__(self, signed: bool) -> None:
         from qst_mav import config
-        from qst_mav.control.reference import parse_reference
         from qst_mav.daemon import Daemon, DaemonOptions
         from qst_mav.link.pymavlink_link import PymavlinkLink
         from qst_mav.pipeline import ControlPipeline
@@ -198,7 +199,7 @@ class _DaemonRig:
         self.t_ns = 10**12
         self.link = PymavlinkLink("udpin:127.0.0.1:0", signing_key=Signing(KEY) if signed else None)
         self.link.target_system, self.link.target_component = 1, 1
-        pipe = ControlPipeline.from_config(cfg, parse_reference("hold", cfg))
+        pipe = ControlPipeline.from_config(cfg, reference_from_config("hold", cfg))
         self.daemon = Daemon(
             cfg, self.link, pipe, DaemonOptions(handshake=False), clock_ns=lambda: self.t_ns
         )

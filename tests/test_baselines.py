@@ -16,11 +16,11 @@ from support import REPO as REPO_ROOT
 from qst_mav import config, quat
 from qst_mav.config import Config, ConfigError
 from qst_mav.control.euler_baseline import EulerSuperTwistingController
-from qst_mav.control.factory import controller_from_config
+from qst_mav.control.factory import controller_from_config, reference_from_config
 from qst_mav.control.geometric import GeometricController
 from qst_mav.control.lqr import LqrController, lqr_axis_gains
 from qst_mav.control.px4_cascade import Px4CascadeController
-from qst_mav.control.reference import RefSample, parse_reference
+from qst_mav.control.reference import RefSample
 from qst_mav.control.supertwisting import SuperTwistingController
 from qst_mav.experiments import inprocess, metrics
 from qst_mav.pipeline import ControlPipeline
@@ -75,7 +75,7 @@ def _free_body(kind: str) -> Config:
 def test_factory_and_pipeline_build_the_kind_the_config_names(kind):
     cfg = _rig(kind)
     assert type(controller_from_config(cfg)) is CLASSES[kind]
-    pipe = ControlPipeline.from_config(cfg, parse_reference("hold", cfg))
+    pipe = ControlPipeline.from_config(cfg, reference_from_config("hold", cfg))
     assert type(pipe.controller) is CLASSES[kind]
 
 

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from support import CONFIGS
 
 from qst_mav import config, quat
-from qst_mav.control.reference import parse_reference
+from qst_mav.control.factory import reference_from_config
 from qst_mav.daemon import (
     CSV_COLUMNS,
     SUMMARY_KEYS,
@@ -122,7 +122,7 @@ class FakeLink:
 def _daemon(tmp_path: Path | None = None, cfg=CFG, send_cost_ns=0, **opts):  # type: ignore[no-untyped-def]
     clock = FakeClock()
     link = FakeLink(clock, send_cost_ns)
-    pipe = ControlPipeline.from_config(cfg, parse_reference("hold", cfg))
+    pipe = ControlPipeline.from_config(cfg, reference_from_config("hold", cfg))
     d = Daemon(
         cfg,
         link,

@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from support import REPO as REPO_ROOT
 
 from qst_mav import config
-from qst_mav.control.reference import parse_reference
+from qst_mav.control.factory import reference_from_config
 from qst_mav.daemon import Daemon, DaemonOptions
 from qst_mav.link import LinkError
 from qst_mav.link.mavsdk_link import MavsdkLink, mavsdk_url
@@ -56,7 +56,7 @@ def test_mavsdk_closed_loop_lockstep_against_the_sitl(tmp_path):
     args += ["--initial-attitude", "0.96,0.2,0.2,-0.1", "--out", f"127.0.0.1:{port}"]
     with SitlProcess(args, timeout_s=20):
         link = MavsdkLink(f"udpin://127.0.0.1:{port}")
-        pipe = ControlPipeline.from_config(cfg, parse_reference("hold", cfg))
+        pipe = ControlPipeline.from_config(cfg, reference_from_config("hold", cfg))
         d = Daemon(
             cfg, link, pipe, DaemonOptions(vehicle_time_s=4.0, log_dir=tmp_path, wall_timeout_s=30)
         )

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from support import CONFIGS
 
 from qst_mav import config, quat
-from qst_mav.control.reference import Hold, RefSample, parse_reference
+from qst_mav.control.factory import reference_from_config
+from qst_mav.control.reference import Hold, RefSample
 from qst_mav.pipeline import (
     GATE_REASONS,
     REJECT_BACKWARDS,
@@ -139,7 +140,7 @@ def test_dt_follows_vehicle_time_and_is_capped():
 
 def test_reference_runs_on_mission_time_from_first_controlled_sample():
     ctl = FakeController()
-    p = _pipe(ctl=ctl, ref=parse_reference("step:10,0,0,1.0", CFG))
+    p = _pipe(ctl=ctl, ref=reference_from_config("step:10,0,0,1.0", CFG))
     for t in (100.0, 100.5, 101.0, 101.5):
         p.on_attitude(AttitudeSample(t, quat.IDENTITY))
     angles = [math.degrees(quat.angle_between(r.q_d, quat.IDENTITY)) for r in ctl.refs]
@@ -278,7 +279,7 @@ def _real_loop(seconds: float, seed: int) -> list[tuple[float, ...]]:
 
     plant = Plant.from_config(CFG, np.random.default_rng(seed))
     plant.set_state(CFG.experiment.initial_attitude, (0.0, 0.0, 0.0))
-    p = ControlPipeline.from_config(CFG, parse_reference("hold", CFG))
+    p = ControlPipeline.from_config(CFG, reference_from_config("hold", CFG))
     out = []
     for _ in range(int(seconds * CFG.link.attitude_rate_hz)):
         r = p.on_attitude(plant.measure_attitude())
@@ -334,7 +335,7 @@ def test_torque_feedback_is_what_quiets_the_rig():
 
     plant = Plant.from_config(CFG, np.random.default_rng(3))
     plant.set_state(CFG.experiment.initial_attitude, (0.0, 0.0, 0.0))
-    p = ControlPipeline.from_config(CFG, parse_reference("hold", CFG))
+    p = ControlPipeline.from_config(CFG, reference_from_config("hold", CFG))
     p._command_torque = None  # as an estimator without the optional input
     err = []
     for _ in range(6 * 250):

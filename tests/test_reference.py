@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from support import CONFIGS
 
 from qst_mav import config, quat
+from qst_mav.control.factory import reference_from_config
 from qst_mav.control.reference import (
     Hold,
     RefSample,
@@ -16,7 +17,6 @@ from qst_mav.control.reference import (
     Step,
     load_sequence,
     min_jerk,
-    parse_reference,
 )
 
 CFG = config.load(str(CONFIGS / "quanser_3dof.toml"))
@@ -121,24 +121,24 @@ def test_hold_and_step():
 
 
 def test_parse_forms(tmp_path):
-    assert parse_reference("hold", CFG).sample(0).q_d == quat.IDENTITY
-    r = parse_reference("hold:10,0,0", CFG).sample(5).q_d
+    assert reference_from_config("hold", CFG).sample(0).q_d == quat.IDENTITY
+    r = reference_from_config("hold:10,0,0", CFG).sample(5).q_d
     assert quat.to_euler(r)[0] == pytest.approx(math.radians(10))
-    st_ = parse_reference("step:0,5,-20,2.5", CFG)
+    st_ = reference_from_config("step:0,5,-20,2.5", CFG)
     assert st_.sample(2.0).q_d == quat.IDENTITY
     assert quat.to_euler(st_.sample(3.0).q_d) == pytest.approx(
         (0.0, math.radians(5), math.radians(-20))
     )
-    sn = parse_reference("sine:pitch,10,0.5", CFG)  # pitch = 10 deg sin(pi t)
+    sn = reference_from_config("sine:pitch,10,0.5", CFG)  # pitch = 10 deg sin(pi t)
     assert quat.to_euler(sn.sample(0.5).q_d) == pytest.approx((0, math.radians(10), 0), abs=1e-12)
     assert quat.to_euler(sn.sample(1.0).q_d) == pytest.approx((0, 0, 0), abs=1e-12)
-    ph = parse_reference("sine:yaw,20,0.25,90", CFG)  # yaw = 20 deg cos(pi t / 2)
+    ph = reference_from_config("sine:yaw,20,0.25,90", CFG)  # yaw = 20 deg cos(pi t / 2)
     assert quat.to_euler(ph.sample(0.0).q_d)[2] == pytest.approx(math.radians(20))
-    full = parse_reference("sine", CFG)
+    full = reference_from_config("sine", CFG)
     assert isinstance(full, Sine) and full.frequency_hz == CFG.experiment.track_frequency_hz
     csv_path = tmp_path / "seq.csv"
     csv_path.write_text("# a comment\nt_s,roll_deg,pitch_deg,yaw_deg\n0,0,0,0\n2,10,0,90\n")
-    seq = parse_reference(f"file:{csv_path}", CFG)
+    seq = reference_from_config(f"file:{csv_path}", CFG)
     assert quat.to_euler(seq.sample(2.0).q_d) == pytest.approx(
         (math.radians(10), 0.0, math.radians(90))
     )
@@ -166,7 +166,7 @@ def test_parse_forms(tmp_path):
 )
 def test_parse_errors(spec, msg):
     with pytest.raises(ValueError, match=msg):
-        parse_reference(spec, CFG)
+        reference_from_config(spec, CFG)
 
 
 def test_file_errors(tmp_path):

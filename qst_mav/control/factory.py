@@ -13,6 +13,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from qst_mav.config import CONTROLLER_KINDS, ConfigError
+from qst_mav.control.reference import Reference, Sine, parse_reference
 
 if TYPE_CHECKING:
     from qst_mav.config import Config
@@ -108,3 +109,10 @@ def controller_from_config(cfg: Config) -> AttitudeController:
             + ", ".join(repr(k) for k in CONTROLLER_KINDS)
         )
     return builder(cfg)
+
+
+def reference_from_config(spec: str, cfg: Config) -> Reference:
+    """:func:`~qst_mav.control.reference.parse_reference` with the config's tracking sine
+    (``experiment.track_amplitude_deg``, ``track_frequency_hz``) as bare ``sine``."""
+    e = cfg.experiment
+    return parse_reference(spec, Sine(e.track_amplitude_rad, e.track_frequency_hz))

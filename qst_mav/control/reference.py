@@ -34,13 +34,10 @@ import tomllib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 from qst_mav import quat
 from qst_mav.quat import Quat, Vec3
-
-if TYPE_CHECKING:
-    from qst_mav.config import Config
 
 DEG = math.pi / 180.0
 TWO_PI = 2.0 * math.pi
@@ -375,7 +372,7 @@ def _waypoint(row: dict[str, object], where: str) -> tuple[float, Quat]:
     raise ValueError(f"{where}: give roll_deg, pitch_deg, yaw_deg or a quaternion")
 
 
-def parse_reference(spec: str, cfg: Config | None = None) -> Reference:
+def parse_reference(spec: str, default_sine: Sine | None = None) -> Reference:
     """A reference from its command-line form.
 
     * ``hold`` holds level with yaw 0 (the identity), *not* the attitude at start: a reference
@@ -383,8 +380,8 @@ def parse_reference(spec: str, cfg: Config | None = None) -> Reference:
       the ZYX attitude (deg).
     * ``step:r,p,y[,t_s]`` steps from level to the ZYX attitude (deg) at ``t_s`` (default 0).
     * ``sine:AXIS,AMP_DEG,FREQ_HZ[,PHASE_DEG]`` one axis (roll, pitch or yaw) about level;
-      ``sine`` alone uses the config's ``experiment.track_amplitude_deg`` and
-      ``track_frequency_hz`` on all three axes (the paper's tracking experiment).
+      ``sine`` alone is ``default_sine`` (from a config, the paper's tracking experiment on
+      all three axes: :func:`qst_mav.control.factory.reference_from_config`).
     * ``file:PATH`` a :class:`Sequence` from CSV or TOML, see :func:`load_sequence`.
 
     A bad spec raises ValueError naming the problem.
@@ -402,10 +399,9 @@ def parse_reference(spec: str, cfg: Config | None = None) -> Reference:
         return Step(_euler_deg(v[0], v[1], v[2]), v[3] if len(v) == 4 else 0.0)
     if kind == "sine":
         if not sep:
-            if cfg is None:
+            if default_sine is None:
                 raise ValueError("reference 'sine' without arguments needs a config")
-            e = cfg.experiment
-            return Sine(e.track_amplitude_rad, e.track_frequency_hz)
+            return default_sine
         parts = [x.strip() for x in rest.split(",")]
         axis = parts[0].lower()
         if axis not in AXES:

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from qst_mav.control.factory import reference_from_config
 from qst_mav.daemon.lifetime import (
     DEFAULT_GIVE_UP_S,
     EXIT_ERROR,
@@ -119,7 +120,6 @@ def check_args(args: argparse.Namespace, cfg: Config) -> str:
     """Every option of ``qst-mav run`` checked before the link opens (UsageError naming the
     option: exit 2); returns the connection string."""
     from qst_mav import cliargs
-    from qst_mav.control.reference import parse_reference
     from qst_mav.link import load_signing_key
 
     given = args.connect is not None
@@ -147,7 +147,7 @@ def check_args(args: argparse.Namespace, cfg: Config) -> str:
     if args.log:
         cliargs.output_dir(args.log, "--log")
     try:
-        parse_reference(args.reference, cfg)
+        reference_from_config(args.reference, cfg)
     except ValueError as exc:
         raise cliargs.UsageError(f"--reference: {exc}") from None
     return connect

@@ -8,6 +8,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from qst_mav.control.factory import reference_from_config
 from qst_mav.daemon.core import Daemon, DaemonOptions
 from qst_mav.daemon.process import SignalStop
 from qst_mav.link import Link
@@ -29,10 +30,9 @@ def build(
     log_dir: Path | None,
 ) -> tuple[Link, ControlPipeline]:
     """The link and the pipeline for one run (``log_dir``: the link's ``traffic.tlog``)."""
-    from qst_mav.control.reference import parse_reference
     from qst_mav.link import open_link, open_signing
 
-    reference = parse_reference(reference_spec, cfg)
+    reference = reference_from_config(reference_spec, cfg)
     pipeline = ControlPipeline.from_config(cfg, reference)
     key = open_signing(signing_key_path, "daemon") if signing_key_path else None
     tlog = log_dir / "traffic.tlog" if log_dir is not None else None

@@ -22,6 +22,7 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mavlink
 
 from qst_mav.config import Config
+from qst_mav.control.factory import reference_from_config
 from qst_mav.experiments import wire
 from qst_mav.experiments.netem import Link, LinkModel
 from qst_mav.experiments.trace import Trace
@@ -60,10 +61,9 @@ def with_controller(cfg: Config, controller: str) -> Config:
 def build_pipeline(cfg: Config, reference_spec: str, controller: str) -> ControlPipeline:
     """The daemon's pipeline for ``cfg`` (:meth:`ControlPipeline.from_config`), the law chosen
     by :func:`with_controller`."""
-    from qst_mav.control.reference import parse_reference
 
     cfg = with_controller(cfg, controller)
-    reference = parse_reference(reference_spec, cfg)
+    reference = reference_from_config(reference_spec, cfg)
     return ControlPipeline.from_config(cfg, reference)
 
 
