@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from qst_mav.allocation import from_controls, to_controls
 from qst_mav.control.interface import AttitudeController as Controller
+from qst_mav.estimation.factory import estimator_from_config
 from qst_mav.quat import Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
 
@@ -189,10 +190,9 @@ class ControlPipeline:
         actuators' authority from :func:`qst_mav.config.actuator_torque_authority`."""
         from qst_mav.config import actuator_torque_authority
         from qst_mav.control.factory import controller_from_config
-        from qst_mav.estimation import RateEstimator
 
         return cls(
-            RateEstimator.from_config(cfg),
+            estimator_from_config(cfg),
             controller_from_config(cfg),
             actuator_torque_authority(cfg.actuators),
             reference,

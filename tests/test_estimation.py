@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from qst_mav import config, quat
 from qst_mav.estimation import RateEstimate, RateEstimator
+from qst_mav.estimation.factory import estimator_from_config
 from qst_mav.estimation.kalman import inv3, q_chain
 from qst_mav.samples import AttitudeSample, GyroSample
 from qst_mav.testing.truth import (
@@ -86,7 +87,7 @@ def raw_difference(truth: Truth) -> np.ndarray:
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.stem)
 def test_from_config_every_shipped_config(path: Path) -> None:
     cfg = config.load(path)
-    est = RateEstimator.from_config(cfg)
+    est = estimator_from_config(cfg)
     assert est.mode == cfg.estimator.mode
     assert est.attitude_noise_rad == pytest.approx(cfg.estimator_attitude_noise_rad())
     if cfg.sensors.encoder_counts_per_rev == COUNTS:

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from qst_mav import config, quat
 from qst_mav.bench import estimator as bench
 from qst_mav.estimation import RateEstimator
+from qst_mav.estimation.factory import estimator_from_config
 from qst_mav.estimation.kalman import DIM_X, gated_update
 from qst_mav.samples import AttitudeSample, GyroSample
 
@@ -96,7 +97,7 @@ def test_command_torque_needs_inertia_and_finite_torque(cfg: config.Config) -> N
     )
     with pytest.raises(ValueError, match="inertia"):
         bare.command_torque((0.1, 0.0, 0.0), 0.0)
-    est = RateEstimator.from_config(cfg)
+    est = estimator_from_config(cfg)
     with pytest.raises(ValueError, match="not finite"):
         est.command_torque((math.nan, 0.0, 0.0), 0.0)
 
@@ -104,7 +105,7 @@ def test_command_torque_needs_inertia_and_finite_torque(cfg: config.Config) -> N
 def test_commanded_torque_predicts_the_acceleration(cfg: config.Config) -> None:
     """A body at rest given 0.1 N m in roll: omegadot = tau / J after the motor lag, before
     any attitude sample could show it."""
-    est = RateEstimator.from_config(cfg)
+    est = estimator_from_config(cfg)
     j = cfg.plant.inertia_kg_m2[0]
     lag = cfg.actuators.time_constant_s
     for k in range(10):
@@ -164,7 +165,7 @@ def test_gated_update_equals_filterpy(seed: int, lag: float, gyro: bool) -> None
 
 
 def test_reset_forgets_the_torque_model(cfg: config.Config) -> None:
-    est = RateEstimator.from_config(cfg)
+    est = estimator_from_config(cfg)
     est.update(AttitudeSample(0.0, quat.IDENTITY), 0.0)
     est.command_torque((0.5, 0.0, 0.0), 0.0)
     est.reset()

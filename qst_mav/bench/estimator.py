@@ -44,7 +44,7 @@ from qst_mav.estimation.baselines import (
     RawDifference,
     RawGyro,
 )
-from qst_mav.estimation.kalman import RateEstimator
+from qst_mav.estimation.factory import estimator_from_config
 from qst_mav.quat import Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
 
@@ -266,7 +266,7 @@ def methods(cfg: Config, gyro: bool) -> list[tuple[str, Factory, tuple[type, ...
     both: tuple[type, ...] = (AttitudeSample, GyroSample)
 
     def kalman() -> _Method:
-        return RateEstimator.from_config(kcfg)
+        return estimator_from_config(kcfg)
 
     def levant() -> _Method:
         return LevantDifferentiator(LEVANT_JERK_BOUND)
@@ -298,7 +298,7 @@ def measure(cfg: Config, *, duration_s: float, seed: int) -> dict[str, Any]:
 def _bias_at(cfg: Config, run: Run, t_s: float) -> tuple[Vec3, Vec3]:
     """The gyro-mode filter's bias estimate at t_s, and the true bias then."""
     kcfg = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, mode="gyro"))
-    est = RateEstimator.from_config(kcfg)
+    est = estimator_from_config(kcfg)
     b: Vec3 = (0.0, 0.0, 0.0)
     true_b = (0.0, 0.0, 0.0)
     for s in run.samples:
