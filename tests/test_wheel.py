@@ -125,6 +125,19 @@ def test_the_installed_wheel_works_from_any_folder(wheel_venv, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
+def test_the_installed_experiment_flies_over_mavlink(wheel_venv, tmp_path):
+    """``qst-mav experiment stabilize`` from the wheel: the SITL and the daemon as the
+    installed package's subprocesses, lockstep over UDP, metrics written."""
+    out = tmp_path / "exp"
+    r = _run(wheel_venv, tmp_path, "experiment", "stabilize", "--duration", "10", "-q",
+             "--out", str(out), timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr  # every verdict passed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["converged"] and metrics["final_error_deg"] < 0.5, metrics
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_the_installed_demo_flies_and_converges(wheel_venv, tmp_path):
     # 8 s: the paper's start settles in about 4 s; the config's pulse at 15 s is not flown
     r = _run(wheel_venv, tmp_path, "demo", "--duration", "8", timeout=180)
