@@ -50,3 +50,17 @@ class FakeClock:
     def advance(self, dt_s: float) -> float:
         self.t += dt_s
         return self.t
+
+
+class FakeNsClock:
+    """A clock the test moves in whole nanoseconds (the daemon's ``time.monotonic_ns``)."""
+
+    def __init__(self, t_ns: int = 10**12) -> None:
+        self.t = t_ns
+
+    def __call__(self) -> int:
+        return self.t
+
+    def advance(self, ns: int) -> int:
+        self.t += ns
+        return self.t

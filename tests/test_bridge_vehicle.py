@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav2
-from support import CONFIGS
+from support import CONFIGS, FakeClock
 
 from qst_mav import config
 from qst_mav.allocation import QuanserMixer, from_controls
@@ -22,14 +22,6 @@ from qst_mav.signing import timestamp_now
 
 CFG = config.load(str(CONFIGS / "quanser_3dof.toml"))
 WATCHDOG_S = CFG.failsafe.watchdog_s
-
-
-class FakeClock:
-    def __init__(self, t: float = 100.0) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
 
 
 class FakeRig:

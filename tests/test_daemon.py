@@ -13,6 +13,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from support import CONFIGS
+from support import FakeNsClock as FakeClock
 
 from qst_mav import config, quat
 from qst_mav.control.factory import reference_from_config
@@ -50,18 +51,6 @@ def _restore_logging():
     lg = logging.getLogger("qst_mav")
     lg.handlers[:] = []
     lg.propagate = True
-
-
-class FakeClock:
-    def __init__(self, t_ns: int = 10**12) -> None:
-        self.t = t_ns
-
-    def __call__(self) -> int:
-        return self.t
-
-    def advance(self, ns: int) -> int:
-        self.t += ns
-        return self.t
 
 
 class FakeLink:

@@ -15,6 +15,7 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from support import poll_until
 
 from qst_mav.link import (
     MAV_STATE_ACTIVE,
@@ -159,8 +160,11 @@ def test_handshake_picks_the_autopilot_and_streams_are_requested():
         assert (ours.type, ours.autopilot, ours.get_srcComponent()) == (18, 8, 191)
         assert ours.system_status == 1  # MAV_STATE_BOOT
         link.send_heartbeat(MAV_STATE_ACTIVE)
-        time.sleep(0.1)
-        assert v.of_type("HEARTBEAT")[-1].system_status == MAV_STATE_ACTIVE
+        poll_until(
+            lambda: v.of_type("HEARTBEAT")[-1].system_status == MAV_STATE_ACTIVE,
+            5.0,
+            what="an ACTIVE heartbeat",
+        )
         link.close()
 
 
@@ -242,8 +246,9 @@ def test_samples_and_messages_become_typed_events():
         (ts,) = [e for e in evs if isinstance(e, TimesyncReply)]
         assert (ts.tc1_ns, ts.ts1_ns) == (123_456_789_000, 111)
         assert any(isinstance(e, VehicleHeartbeat) for e in evs)
-        time.sleep(0.1)
-        answers = [m for m in v.of_type("TIMESYNC") if m.tc1 != 0]
+        answers = poll_until(
+            lambda: [m for m in v.of_type("TIMESYNC") if m.tc1 != 0], 5.0, what="TIMESYNC answer"
+        )
         assert [m.ts1 for m in answers] == [777]
         link.close()
 
@@ -267,7 +272,7 @@ def test_commands_and_debug_on_the_wire():
         link.wait_vehicle(3.0)
         link.send_controls(4_000, (0.5, -0.25, 1.0))
         link.send_debug(4_000, (1.0, 2.0, 3.0), (4.0, 5.0, 6.0), (7.0, 8.0, 9.0), 5, 12.5)
-        time.sleep(0.2)
+        poll_until(lambda: len(v.of_type("NAMED_VALUE_FLOAT")) >= 2, 5.0, what="debug values")
         (c,) = v.of_type("SET_ACTUATOR_CONTROL_TARGET")
         assert (c.time_usec, c.group_mlx, c.target_system, c.target_component) == (4000, 0, 1, 1)
         assert list(c.controls) == [0.5, -0.25, 1.0, 0, 0, 0, 0, 0]
@@ -295,7 +300,7 @@ def test_signing_accepts_signed_and_rejects_unsigned(tmp_path):
         link = _link(v.port, signing_key=key)
         link.wait_vehicle(3.0)
         link.send_controls(1000, (0.1, 0.0, 0.0))
-        time.sleep(0.2)
+        poll_until(lambda: v.of_type("SET_ACTUATOR_CONTROL_TARGET"), 5.0, what="the command")
         assert v.rejected == 0 and len(v.of_type("SET_ACTUATOR_CONTROL_TARGET")) == 1
         assert link.stats().rejected_unsigned == 0
         link.close()
@@ -303,8 +308,8 @@ def test_signing_accepts_signed_and_rejects_unsigned(tmp_path):
     with FakeVehicle(key=hashlib.sha256(b"other").digest(), sign=False) as v:
         link = _link(v.port, signing_key=key)
         link.send_heartbeat(MAV_STATE_ACTIVE)
-        time.sleep(0.2)
-        assert v.rejected >= 1 and v.of_type("HEARTBEAT") == []
+        poll_until(lambda: v.rejected >= 1, 5.0, what="a rejected frame")
+        assert v.of_type("HEARTBEAT") == []
         link.close()
 
 
