@@ -13,9 +13,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from support import CONFIGS
+from support import FakeNsClock as FakeClock
 
 from qst_mav import config, quat
-from qst_mav.control.reference import parse_reference
+from qst_mav.control.factory import reference_from_config
 from qst_mav.daemon import (
     CSV_COLUMNS,
     SUMMARY_KEYS,
@@ -50,18 +51,6 @@ def _restore_logging():
     lg = logging.getLogger("qst_mav")
     lg.handlers[:] = []
     lg.propagate = True
-
-
-class FakeClock:
-    def __init__(self, t_ns: int = 10**12) -> None:
-        self.t = t_ns
-
-    def __call__(self) -> int:
-        return self.t
-
-    def advance(self, ns: int) -> int:
-        self.t += ns
-        return self.t
 
 
 class FakeLink:
@@ -122,7 +111,7 @@ class FakeLink:
 def _daemon(tmp_path: Path | None = None, cfg=CFG, send_cost_ns=0, **opts):  # type: ignore[no-untyped-def]
     clock = FakeClock()
     link = FakeLink(clock, send_cost_ns)
-    pipe = ControlPipeline.from_config(cfg, parse_reference("hold", cfg))
+    pipe = ControlPipeline.from_config(cfg, reference_from_config("hold", cfg))
     d = Daemon(
         cfg,
         link,

@@ -13,7 +13,14 @@ from qst_mav.sitl.cli import PX4_OUTS, stream_outs
 from qst_mav.sitl.process import SitlProcess
 from qst_mav.testing.mavclient import MavClient
 
-NAMES = ["COM_OF_LOSS_T", "QST_DIST_X", "QST_DIST_Y", "QST_DIST_Z", "QST_ATT_NOISE"]
+NAMES = [
+    "COM_OF_LOSS_T",
+    "QST_DIST_X",
+    "QST_DIST_Y",
+    "QST_DIST_Z",
+    "QST_ATT_NOISE",
+    "QST_OBL_DISARM",
+]
 
 
 def test_streams_to_px4s_ports_unless_switched_off():
