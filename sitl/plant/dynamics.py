@@ -56,14 +56,10 @@ def f(t: float, x: Sequence[float], u: Vec3, p: BodyParams) -> State:
 def rk4_step(t: float, x: State, u: Vec3, p: BodyParams, h: float) -> State:
     """One classical RK4 step of :func:`f` with u held, then the quaternion renormalized.
 
-    The four stages are :func:`f` written out inline on plain floats (the plant's hot path:
-    no stage tuples, no calls), bit-identical to the generic form (``tests/test_plant.py``).
-    The quaternion rates are kept at twice their value (``A = 2 a``, without f's ``0.5 *``)
-    and the halving moved into the step sizes (``h/4`` for ``h/2 a``, ``h/12`` for ``h/6``):
-    a factor of two is exact in binary floating point and commutes with every rounding (away
-    from subnormals), so ``(h/2) (0.5 A)`` and ``(h/4) A`` are the same number, and so are
-    the weighted sums. t is unused (f is autonomous).
-    """
+    :func:`f`'s four stages inline on floats (the hot path), bit-identical to the generic form
+    (``tests/test_plant.py``): the quaternion rates are kept doubled, f's ``0.5 *`` moved into
+    the step sizes (``h/4``, ``h/12``); a factor of two is exact and commutes with every
+    rounding (away from subnormals). t is unused (f is autonomous)."""
     hh = 0.5 * h
     hq = 0.5 * hh  # (h/2) * 0.5
     h6 = h / 6.0
