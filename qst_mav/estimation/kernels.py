@@ -208,13 +208,13 @@ def _update_into(
     g[0], g[1], g[2], g[3] = s0[0], s0[1], s0[2], v0
     g[4], g[5], g[6], g[7] = s1[0], s1[1], s1[2], v1
     g[8], g[9], g[10], g[11] = s2[0], s2[1], s2[2], v2
-    np.matmul(PHT, w.G, out=w.KA)
+    np.matmul(PHT, w.G, w.KA)  # out positional: a third cheaper than out= for matmul
     dx = w.dx.tolist()
     X = w.X
-    np.matmul(w.K, PHT.T, out=X)
-    np.subtract(P, X, out=X)  # M = P - K (P H^T)^T
-    np.add(X, w.XT, out=P)  # (M + M^T) / 2
-    P *= 0.5
+    np.matmul(w.K, PHT.T, X)
+    np.subtract(P, X, X)  # M = P - K (P H^T)^T
+    np.add(X, w.XT, P)  # (M + M^T) / 2
+    np.multiply(P, 0.5, P)
     return dx
 
 
@@ -306,9 +306,9 @@ class ErrorCovariance:
             f[40], f[41], f[51], f[53], f[63], f[64] = gyro_jac
         P = self._own_P()
         FP = self._FP
-        np.dot(self.F, P, out=FP)
-        np.dot(FP, self._FT, out=P)
-        P += self._process_noise(dt, q_key)
+        np.dot(self.F, P, FP)  # (out positional, as in the update)
+        np.dot(FP, self._FT, P)
+        np.add(P, self._process_noise(dt, q_key), P)
 
     def _process_noise(self, dt: float, q_key: tuple[bool, float, float]) -> FloatArray:
         """Q of an interval dt (12 x 12), from a small cache keyed by dt and the model."""
