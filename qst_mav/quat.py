@@ -364,14 +364,22 @@ def conj_batch(q: npt.ArrayLike) -> FloatArray:
 
 
 def to_euler_batch(q: npt.ArrayLike) -> FloatArray:
-    """ZYX Euler angles (roll, pitch, yaw) in rad for each row; pitch clipped at +/-90 deg."""
+    """ZYX Euler angles (roll, pitch, yaw) in rad for each row, as :func:`to_euler`: at
+    gimbal lock roll = 0 and the rotation about the vertical all in yaw."""
     qa = _arr(q)
     qa = qa / np.linalg.norm(qa, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(qa, -1, 0)
     sinp = np.clip(2.0 * (w * y - x * z), -1.0, 1.0)
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(sinp)
     yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.stack([roll, np.arcsin(sinp), yaw], axis=-1)
+    lock = np.abs(sinp) >= 1.0 - GIMBAL_LOCK_TOL
+    if np.any(lock):  # the scalar version's branch, element by element
+        lock_yaw = np.where(sinp > 0, -2.0, 2.0) * np.arctan2(x, w)
+        roll = np.where(lock, 0.0, roll)
+        pitch = np.where(lock, np.copysign(0.5 * np.pi, sinp), pitch)
+        yaw = np.where(lock, np.arctan2(np.sin(lock_yaw), np.cos(lock_yaw)), yaw)
+    return np.stack([roll, pitch, yaw], axis=-1)
 
 
 def angle_between_batch(q: npt.ArrayLike, q_d: npt.ArrayLike) -> FloatArray:

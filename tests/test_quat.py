@@ -2,7 +2,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -156,6 +156,7 @@ def test_skew_is_cross_product():
 
 
 @given(st.lists(quats, min_size=1, max_size=5), st.lists(quats, min_size=5, max_size=5))
+@example(a=[quat.normalize((0.0, 1.0, 0.0, 1.0))], b=[(0.0, 0.0, 0.0, 1.0)] * 5)  # gimbal lock
 def test_batched_versions_match_single(a, b):
     a = (a * 5)[:5]
     A, B = np.array(a), np.array(b)
