@@ -48,6 +48,7 @@ from qst_mav.signing import Signing
 from qst_mav.vehicle.commands import ACCEPTED, UNSUPPORTED
 from qst_mav.vehicle.core import Answer, VehicleCore
 from qst_mav.vehicle.protocol import COMPONENT_ID, MSG_AUTOPILOT_VERSION, SYSTEM_ID
+from qst_mav.vehicle.streams import Stream, StreamSchedule
 
 __all__ = ["COMPONENT_ID", "SYSTEM_ID", "BridgeStats", "BridgeVehicle"]
 
@@ -149,7 +150,13 @@ class BridgeVehicle(VehicleCore):
         self._fixed_down = budget.bridge_fixed_traffic()
         self._fixed_up = budget.companion_traffic(cfg.link.debug_rate_hz)
         self.plan = self._plan()
-        self._next: dict[int, float] = {}
+        # The vehicle core's schedule on the bridge clock, at the rates the budget grants; no
+        # tolerance (eps 0): a real-time loop wakes at the due time, not on a step grid.
+        self.schedule = StreamSchedule(
+            {mid: Stream.of(None) for mid in (ATTITUDE_QUATERNION, ACTUATOR_CONTROL_TARGET)},
+            step_s=0.0,
+            eps=0.0,
+        )
         self._read_period = 1.0 / cfg.bridge.read_rate_hz
         self._next_read = self.boot_s
         self._next_heartbeat = self.boot_s
@@ -402,12 +409,12 @@ class BridgeVehicle(VehicleCore):
         if self._log is not None:
             self._log("info", plan.describe())
         self._announce_reductions()
-        for k in list(self._next):
-            if plan.granted_hz.get(k, 0.0) <= 0.0:
-                del self._next[k]
-        for k, hz in plan.granted_hz.items():
-            if hz > 0.0 and k not in self._next:
-                self._next[k] = now_s
+        self._apply_plan(now_s)
+
+    def _apply_plan(self, now_s: float) -> None:
+        for mid in self.schedule.streams:
+            hz = self.plan.granted_hz.get(mid, 0.0)
+            self.schedule.set_period(mid, 1.0 / hz if hz > 0.0 else None, now_s)
 
     # ---- the loop ----
 
@@ -429,9 +436,7 @@ class BridgeVehicle(VehicleCore):
 
     def start(self, now_s: float) -> None:
         """First call: schedule the streams and say what the budget granted."""
-        for k, hz in self.plan.granted_hz.items():
-            if hz > 0.0:
-                self._next[k] = now_s
+        self._apply_plan(now_s)
         self._next_read = now_s
         self._next_heartbeat = now_s
         if self._log is not None:
@@ -445,34 +450,28 @@ class BridgeVehicle(VehicleCore):
     def step(self, now_s: float) -> float:
         """Do what is due at ``now_s``: encoder read and range check, streams, heartbeat, the
         watchdog. Returns the time of the next thing due."""
-        att_due = ATTITUDE_QUATERNION in self._next and now_s >= self._next[ATTITUDE_QUATERNION]
+        sched = self.schedule
+        att_slot = sched.streams[ATTITUDE_QUATERNION].next_due
+        due = sched.due(now_s)  # in its order: the attitude before the actuator target
         retry: float | None = None
+        att_due = ATTITUDE_QUATERNION in due
         if att_due or now_s >= self._next_read:
             r = self._read(now_s)
-            if att_due:
-                if self.time_boot_ms(r.t_s) > self._last_att_ms:
-                    self._attitude(r)
-                else:
-                    # The encoders have no newer time stamp yet (the companion rejects repeated
-                    # times): keep the slot and look again shortly.
-                    att_due = False
-                    retry = now_s + RETRY_S
-        for k, t_next in list(self._next.items()):
-            if now_s < t_next or (k == ATTITUDE_QUATERNION and not att_due):
-                continue
-            period = 1.0 / self.plan.granted_hz[k]
-            # Keep the phase (a late sample is followed by an early one, so the rate holds);
-            # more than a period behind, restart from now rather than send a burst.
-            nxt = t_next + period
-            self._next[k] = nxt if nxt > now_s else now_s + period
-            if k == ACTUATOR_CONTROL_TARGET:
-                self._actuator_target(now_s)
+            if att_due and self.time_boot_ms(r.t_s) > self._last_att_ms:
+                self._attitude(r)
+            elif att_due:
+                # The encoders have no newer time stamp yet (the companion rejects repeated
+                # times): keep the slot and look again shortly.
+                sched.hold(ATTITUDE_QUATERNION, att_slot)
+                retry = now_s + RETRY_S
+        if ACTUATOR_CONTROL_TARGET in due:
+            self._actuator_target(now_s)
         if now_s >= self._next_heartbeat:
             self._heartbeat()
             self._next_heartbeat = now_s + 1.0
         deadline = self._check_watchdog(now_s)
         self.check_offboard(now_s)  # the mode falls back; a long loss disarms
-        times = [self._next_read, self._next_heartbeat, *self._next.values()]
+        times = [self._next_read, self._next_heartbeat, *sched.due_times()]
         if retry is not None:
             times = [t if t > now_s else retry for t in times]
         if deadline is not None:

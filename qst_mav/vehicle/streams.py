@@ -82,3 +82,21 @@ class StreamSchedule:
             st.next_due = min(st.next_due, now + st.interval_s) if st.next_due > now else now
         self._soonest = -math.inf
         return int(mavlink.MAV_RESULT_ACCEPTED)
+
+    def set_period(self, mid: int, period_s: float | None, now: float) -> None:
+        """A stream's period set from outside (the bridge's link budget grants the rates):
+        ``None`` off; a stream switched on is due ``now``, one already on keeps its phase."""
+        st = self.streams[mid]
+        if period_s is not None and st.interval_s is None:
+            st.next_due = now
+        st.interval_s = period_s
+        self._soonest = -math.inf
+
+    def hold(self, mid: int, next_due: float) -> None:
+        """Put a stream's slot back to ``next_due`` (a sample that could not go out yet)."""
+        self.streams[mid].next_due = next_due
+        self._soonest = -math.inf
+
+    def due_times(self) -> list[float]:
+        """When each stream that is on is next due."""
+        return [s.next_due for s in self.streams.values() if s.interval_s is not None]
