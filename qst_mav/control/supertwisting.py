@@ -94,22 +94,22 @@ def multiplicative_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
     odx, ody, odz = ref.omega_d_rad_s
     adx, ady, adz = ref.omegadot_d_rad_s2
     lx, ly, lz = lam
-    # q_e = conj(q_d) * q, shortest path (eta >= 0).
-    ew_ = dw * qw + dx * qx + dy * qy + dz * qz
+    # q_e = conj(q_d) * q = (eta, ex, ey, ez), shortest path (eta >= 0).
+    eta = dw * qw + dx * qx + dy * qy + dz * qz
     ex = dw * qx - dx * qw - dy * qz + dz * qy
     ey = dw * qy + dx * qz - dy * qw - dz * qx
     ez = dw * qz - dx * qy + dy * qx - dz * qw
-    if ew_ < 0.0:
-        ew_, ex, ey, ez = -ew_, -ex, -ey, -ez
+    if eta < 0.0:
+        eta, ex, ey, ez = -eta, -ex, -ey, -ez
     # R(q_e)^T v = conj(q_e) v q_e: desired-frame vectors in the body frame.
-    rx, ry, rz = _rotate_inv(ew_, ex, ey, ez, odx, ody, odz)
-    bx, by, bz = _rotate_inv(ew_, ex, ey, ez, adx, ady, adz)
+    rx, ry, rz = _rotate_inv(eta, ex, ey, ez, odx, ody, odz)
+    bx, by, bz = _rotate_inv(eta, ex, ey, ez, adx, ady, adz)
     # e_w = omega - R^T omega_d
     vx, vy, vz = wx - rx, wy - ry, wz - rz
     # e_q' = 1/2 (eta I + [eps x]) e_w
-    tx = ew_ * vx + (ey * vz - ez * vy)
-    ty = ew_ * vy + (ez * vx - ex * vz)
-    tz = ew_ * vz + (ex * vy - ey * vx)
+    tx = eta * vx + (ey * vz - ez * vy)
+    ty = eta * vy + (ez * vx - ex * vz)
+    tz = eta * vz + (ex * vy - ey * vx)
     # a_ff = R^T omegadot_d - omega x (R^T omega_d) - 1/2 Lambda T(q_e) e_w
     return (
         vx + lx * ex,
