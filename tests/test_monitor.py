@@ -531,6 +531,9 @@ def test_dashboard_in_a_pseudo_terminal_shows_attitude_and_rates(
         ["-m", "qst_mav", "monitor", sitl.connection_string, "--record", str(tlog)],
         dimensions=(60, 160),
         encoding="utf-8",
+        # Ctrl-C can cut a frame inside a multi-byte box character, and the tty echoes "^C"
+        # after it: what a terminal shows as one replacement character.
+        codec_errors="replace",
         env={**os.environ, "TERM": "xterm-256color", "COLUMNS": "160", "LINES": "60"},
         timeout=5,
     )
