@@ -16,3 +16,22 @@ class QstMavError(Exception):
 class LinkError(QstMavError, RuntimeError):
     """A connection (UDP, TCP, serial, a log file) that cannot be opened or used; the message
     names it and why."""
+
+
+def report_child_exit(
+    name: str,
+    died: int | None,
+    stderr: str,
+    exc: BaseException | None,
+    error: type[QstMavError],
+) -> None:
+    """At the end of a ``with`` block around a child process: a child that had died non-zero
+    by itself is raised as ``error`` (or noted on the exception already propagating, ``exc``);
+    otherwise its stderr is noted on ``exc``, if any."""
+    if died is not None and died != 0:
+        msg = f"{name} died with exit code {died}; stderr:\n{stderr}"
+        if exc is None:
+            raise error(msg)
+        exc.add_note(msg)
+    elif exc is not None and stderr.strip():
+        exc.add_note(f"{name} stderr:\n{stderr}")

@@ -25,7 +25,7 @@ from types import TracebackType
 from typing import IO
 
 from qst_mav import cliargs
-from qst_mav.errors import QstMavError
+from qst_mav.errors import QstMavError, report_child_exit
 
 
 class SitlError(QstMavError, RuntimeError):
@@ -177,14 +177,7 @@ class SitlProcess:
         err = self.stderr_text()
         if self._stderr is not None:
             self._stderr.close()
-        if died is not None and died != 0:
-            msg = f"qst-mav sitl died with exit code {died}; stderr:\n{err}"
-            if exc is not None:
-                exc.add_note(msg)
-            else:
-                raise SitlError(msg)
-        elif exc is not None and err.strip():
-            exc.add_note(f"qst-mav sitl stderr:\n{err}")
+        report_child_exit("qst-mav sitl", died, err, exc, SitlError)
 
     def wait_for_line(self, text: str, timeout_s: float) -> str:
         """Wait until a stdout line containing text appears; returns it."""

@@ -62,7 +62,7 @@ def test_sim_only_options_are_refused_for_the_real_rig(capsys, pty_path):
 
 def test_signing_key_is_the_documented_derivation(tmp_path):
     # docs/ARCHITECTURE.md, Signing: SHA-256 of the stripped contents, as the daemon derives it.
-    from qst_mav.link import load_signing_key as daemon_key
+    from qst_mav.signing import load_key as daemon_key
 
     p = tmp_path / "key.txt"
     p.write_text("  correct horse battery staple\n")

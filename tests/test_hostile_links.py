@@ -23,10 +23,10 @@ from support import CONFIGS
 
 from qst_mav import config, quat
 from qst_mav.daemon import Daemon, DaemonOptions, build
-from qst_mav.link import AttitudeTarget, open_signing
+from qst_mav.link import AttitudeTarget
 from qst_mav.link.pymavlink_link import PymavlinkLink
 from qst_mav.samples import AttitudeSample
-from qst_mav.signing import timestamp_now
+from qst_mav.signing import open_signing, timestamp_now
 from qst_mav.sitl.process import SitlProcess
 from qst_mav.testing.mavclient import MavClient
 

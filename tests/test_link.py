@@ -23,12 +23,11 @@ from qst_mav.link import (
     LinkError,
     TimesyncReply,
     VehicleHeartbeat,
-    load_signing_key,
     open_link,
 )
 from qst_mav.link.pymavlink_link import PymavlinkLink
 from qst_mav.samples import AttitudeSample, GyroSample
-from qst_mav.signing import timestamp_now
+from qst_mav.signing import load_key, timestamp_now
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -286,7 +285,7 @@ def test_commands_and_debug_on_the_wire():
 def test_signing_accepts_signed_and_rejects_unsigned(tmp_path):
     keyfile = tmp_path / "key"
     keyfile.write_text("  correct horse battery staple \n")
-    key = load_signing_key(keyfile)
+    key = load_key(keyfile)
     assert key == hashlib.sha256(b"correct horse battery staple").digest()
     # An unsigned vehicle: nothing it says gets through, and it is counted.
     with FakeVehicle() as v:
@@ -315,10 +314,10 @@ def test_signing_accepts_signed_and_rejects_unsigned(tmp_path):
 
 def test_signing_key_file_errors(tmp_path):
     with pytest.raises(LinkError, match="cannot read"):
-        load_signing_key(tmp_path / "missing")
+        load_key(tmp_path / "missing")
     (tmp_path / "empty").write_text(" \n")
     with pytest.raises(LinkError, match="empty"):
-        load_signing_key(tmp_path / "empty")
+        load_key(tmp_path / "empty")
 
 
 def test_tlog_holds_both_directions_and_mavlogdump_reads_it(tmp_path):

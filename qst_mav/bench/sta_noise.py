@@ -23,7 +23,6 @@ import json
 import numpy as np
 
 from qst_mav.compare import metrics, runs
-from qst_mav.experiments import inprocess
 from qst_mav.experiments import metrics as em
 
 
@@ -34,16 +33,7 @@ def fly(task: runs.Task, extra: dict[str, object]) -> dict[str, object]:
         changes={**spec.changes, **extra},
         plant_changes={**spec.plant_changes, **extra} if spec.plant_changes else {},
     )
-    cfg, vehicle = runs.configs(task, spec)
-    tr = inprocess.run(
-        cfg,
-        reference_spec=spec.reference,
-        initial_q=spec.initial_q,
-        duration_s=task.duration_s,
-        seed=task.seed,
-        plant_cfg=vehicle,
-        link=spec.link,
-    ).trace
+    tr, vehicle, spec = runs.fly(task, spec)
     row = metrics.row(tr, vehicle, spec)
     late = tr.t_s >= tr.t_s[-1] - 10.0
     return {

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 from array import array
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -47,6 +47,7 @@ from qst_mav.config import Config, ConfigError, actuator_torque_authority
 from qst_mav.signing import Signing
 from qst_mav.vehicle.commands import ACCEPTED, UNSUPPORTED
 from qst_mav.vehicle.core import Answer, VehicleCore
+from qst_mav.vehicle.counters import Counters
 from qst_mav.vehicle.protocol import COMPONENT_ID, MSG_AUTOPILOT_VERSION, SYSTEM_ID
 from qst_mav.vehicle.streams import Stream, StreamSchedule
 
@@ -66,15 +67,16 @@ Log = Callable[[str, str], None]  # (level, text)
 
 @dataclass
 class BridgeStats:
-    """Counters, printed by the CLI at exit."""
+    """Counters, printed by the CLI at exit. What the vehicle core counts (foreign and denied
+    commands, handler errors) is read from its :class:`Counters`, not copied."""
 
+    core: Counters = field(default_factory=Counters, repr=False)
     rx_frames: int = 0
     rx_bad: int = 0  # CRC errors, bad prefixes, truncated frames
     rx_unsigned_rejected: int = 0
     commands_applied: int = 0
     commands_ignored_disarmed: int = 0
     commands_rejected: int = 0
-    commands_foreign: int = 0  # addressed to another system / component
     watchdog_trips: int = 0
     range_faults: int = 0
     attitude_sent: int = 0
@@ -82,12 +84,28 @@ class BridgeStats:
     statustexts: int = 0
     tx_frames: int = 0
     tx_dropped: int = 0
-    commands_denied: int = 0  # a parameter not finite, not whole, or out of range
     rx_unknown: int = 0
-    handler_errors: int = 0  # a message whose handling raised (counted, never fatal)
+
+    @property
+    def commands_foreign(self) -> int:
+        """Addressed to another system / component."""
+        return self.core.wrong_target
+
+    @property
+    def commands_denied(self) -> int:
+        """A parameter not finite, not whole, or out of range."""
+        return self.core.denied_commands
+
+    @property
+    def handler_errors(self) -> int:
+        """A message whose handling raised (counted, never fatal)."""
+        return self.core.handler_errors
 
     def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "core"}
+        for name in ("commands_foreign", "commands_denied", "handler_errors"):
+            out[name] = getattr(self, name)
+        return out
 
 
 class BridgeVehicle(VehicleCore):
@@ -127,6 +145,7 @@ class BridgeVehicle(VehicleCore):
             self._emit, offboard_loss_s=cfg.failsafe.watchdog_s, loss_hi_s=10.0,
             signing_key=signing_key, log=log or (lambda level, text: None),
         )  # fmt: skip
+        self.stats.core = self.counters
         # A stream parser that resynchronises right after a false frame (qst_mav.framing).
         self.parser = self.new_parser()
         self.signed = self.signing is not None
@@ -304,9 +323,6 @@ class BridgeVehicle(VehicleCore):
             return
         self.stats.rx_frames += 1
         super().on_message(m, now_s)
-        c, st = self.counters, self.stats
-        st.commands_foreign, st.commands_denied = c.wrong_target, c.denied_commands
-        st.handler_errors = c.handler_errors
 
     def on_peer_heartbeat(self, m: mavlink2.MAVLink_message, t: float) -> None:
         peer = (m.get_srcSystem(), m.get_srcComponent())

@@ -143,9 +143,11 @@ def configs(task: Task, spec: Spec) -> tuple[Config, Config]:
     return cfg, config.load_dict(vehicle, label + " (vehicle)")
 
 
-def fly(task: Task) -> tuple[Trace, Config, Spec]:
-    """Fly one task in process; its trace (ground truth per cycle), vehicle config, spec."""
-    spec = spec_of(task.scenario, task.seed, task.duration_s)
+def fly(task: Task, spec: Spec | None = None) -> tuple[Trace, Config, Spec]:
+    """Fly one task in process; its trace (ground truth per cycle), vehicle config, spec.
+    ``spec`` overrides the task's scenario spec (a variant of it, as ``bench sta_noise``)."""
+    if spec is None:
+        spec = spec_of(task.scenario, task.seed, task.duration_s)
     cfg, vehicle = configs(task, spec)
     res = inprocess.run(
         cfg,

@@ -120,7 +120,7 @@ def check_args(args: argparse.Namespace, cfg: Config) -> str:
     """Every option of ``qst-mav run`` checked before the link opens (UsageError naming the
     option: exit 2); returns the connection string."""
     from qst_mav import cliargs
-    from qst_mav.link import load_signing_key
+    from qst_mav.signing import load_key
 
     given = args.connect is not None
     connect: str = args.connect if given else cfg.link.connect
@@ -139,7 +139,7 @@ def check_args(args: argparse.Namespace, cfg: Config) -> str:
         raise cliargs.UsageError(f"--rt-priority must be 1..99, got {args.rt_priority}")
     if args.signing_key:
         try:
-            load_signing_key(args.signing_key)
+            load_key(args.signing_key)
         except LinkError as exc:
             raise cliargs.UsageError(f"--signing-key: {exc}") from None
     if args.summary:

@@ -30,7 +30,8 @@ def build(
     log_dir: Path | None,
 ) -> tuple[Link, ControlPipeline]:
     """The link and the pipeline for one run (``log_dir``: the link's ``traffic.tlog``)."""
-    from qst_mav.link import open_link, open_signing
+    from qst_mav.link import open_link
+    from qst_mav.signing import open_signing
 
     reference = reference_from_config(reference_spec, cfg)
     pipeline = ControlPipeline.from_config(cfg, reference)

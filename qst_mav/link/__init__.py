@@ -20,8 +20,6 @@ from typing import TYPE_CHECKING, Protocol
 
 from qst_mav.errors import LinkError
 from qst_mav.quat import Quat, Vec3
-from qst_mav.signing import load_key as load_signing_key  # noqa: F401  (re-exported)
-from qst_mav.signing import open_signing as open_signing
 
 if TYPE_CHECKING:
     from qst_mav.signing import Signing

@@ -27,7 +27,7 @@ from types import TracebackType
 from typing import IO, Any
 
 from qst_mav import cliargs
-from qst_mav.errors import QstMavError
+from qst_mav.errors import QstMavError, report_child_exit
 
 
 class BridgeHarnessError(QstMavError, RuntimeError):
@@ -275,11 +275,4 @@ class SimBridgePty:
         for c in (self._bridge, self._relay):
             if c is not None:
                 c.close()
-        if died is not None and died != 0:
-            msg = f"qst-mav bridge died with exit code {died}; stderr:\n{err}"
-            if exc is not None:
-                exc.add_note(msg)
-            else:
-                raise BridgeHarnessError(msg)
-        elif exc is not None and err.strip():
-            exc.add_note(f"qst-mav bridge stderr:\n{err}")
+        report_child_exit("qst-mav bridge", died, err, exc, BridgeHarnessError)
