@@ -36,19 +36,12 @@ def poll_until(
 
 
 class FakeClock:
-    """A clock the test moves: ``clock()`` is seconds, ``clock.ns()`` nanoseconds."""
+    """A clock in seconds that the test moves by setting ``t``."""
 
     def __init__(self, t_s: float = 100.0) -> None:
         self.t = t_s
 
     def __call__(self) -> float:
-        return self.t
-
-    def ns(self) -> int:
-        return round(self.t * 1e9)
-
-    def advance(self, dt_s: float) -> float:
-        self.t += dt_s
         return self.t
 
 
