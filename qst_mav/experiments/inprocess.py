@@ -12,8 +12,9 @@ rounding of the float32 arithmetic (``tests/test_experiment_transport.py`` state
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -68,17 +69,11 @@ def build_pipeline(cfg: Config, reference_spec: str, controller: str) -> Control
 
 
 class _Recorder:
-    """The trace being filled, one row per controlled cycle, and the refused samples."""
-
-    NAMES = (
-        "q", "q_d", "omega_rad_s", "omega_d_rad_s", "tau_nm", "s",
-        "tau_applied_nm", "voltages_v", "d_nm",
-    )  # fmt: skip
+    """The trace being filled, one row per controlled cycle, and the refused samples. A cycle
+    keeps its (time, truth, result) as they are; the columns are built once at the end."""
 
     def __init__(self) -> None:
-        self.cols: dict[str, list[tuple[float, ...]]] = {name: [] for name in self.NAMES}
-        self.times: list[float] = []
-        self.sat: list[tuple[bool, bool, bool]] = []
+        self.rows: list[tuple[float, _Truth, CycleResult]] = []
         self.rejected: dict[str, int] = {}
         self.first_rejected_t_s: float | None = None
 
@@ -90,41 +85,36 @@ class _Recorder:
     def row(self, t_s: float, truth: _Truth, res: CycleResult) -> None:
         """A row of the daemon's cycles.csv (it logs every cycle that ran, also those on a
         refused estimator update), joined with the ground truth."""
-        cols, st, ref = self.cols, res.status, res.ref
-        assert ref is not None
-        self.times.append(t_s)
-        cols["q"].append(truth[0])
-        cols["omega_rad_s"].append(truth[1])
-        cols["tau_applied_nm"].append(truth[2])
-        cols["voltages_v"].append(truth[3])
-        cols["d_nm"].append(truth[4])
-        cols["q_d"].append(ref.q_d)
-        cols["omega_d_rad_s"].append(ref.omega_d_rad_s)
-        cols["tau_nm"].append(res.tau_cmd_nm)
-        cols["s"].append(st.s if st is not None else _NAN3)
-        m = res.sat_mask
-        self.sat.append((bool(m & 1), bool(m & 2), bool(m & 4)))
+        assert res.ref is not None
+        self.rows.append((t_s, truth, res))
 
     def result(self, has_volts: bool) -> RunResult:
-        n = len(self.times)
+        rows = self.rows
+        n = len(rows)
         if not n:
             raise ValueError("the pipeline controlled no cycle: nothing to record")
 
-        def arr(name: str, width: int) -> npt.NDArray[np.float64]:
-            return np.array(self.cols[name], dtype=np.float64).reshape(n, width)
+        def arr(vals: Iterable[tuple[float, ...]], width: int) -> npt.NDArray[np.float64]:
+            # Every row has ``width`` floats: np.array(vals) without its per-row checks.
+            flat = itertools.chain.from_iterable(vals)
+            return np.fromiter(flat, dtype=np.float64, count=n * width).reshape(n, width)
 
+        truth = [r[1] for r in rows]
+        res = [r[2] for r in rows]
+        refs = [r.ref for r in res if r.ref is not None]
+        sat = [(m & 1, m & 2, m & 4) for m in (r.sat_mask for r in res)]
         trace = Trace(
-            t_s=np.array(self.times, dtype=np.float64),
-            q=arr("q", 4),
-            q_d=arr("q_d", 4),
-            omega_rad_s=arr("omega_rad_s", 3),
-            omega_d_rad_s=arr("omega_d_rad_s", 3),
-            tau_nm=arr("tau_nm", 3),
-            s=arr("s", 3),
-            saturated=np.array(self.sat, dtype=bool).reshape(n, 3),
-            tau_applied_nm=arr("tau_applied_nm", 3),
-            voltages_v=arr("voltages_v", 4) if has_volts else None,
-            d_nm=arr("d_nm", 3),
+            t_s=np.fromiter((r[0] for r in rows), dtype=np.float64, count=n),
+            q=arr((x[0] for x in truth), 4),
+            q_d=arr((f.q_d for f in refs), 4),
+            omega_rad_s=arr((x[1] for x in truth), 3),
+            omega_d_rad_s=arr((f.omega_d_rad_s for f in refs), 3),
+            tau_nm=arr((r.tau_cmd_nm for r in res), 3),
+            s=arr((r.status.s if r.status is not None else _NAN3 for r in res), 3),
+            saturated=np.array(sat, dtype=bool).reshape(n, 3),
+            tau_applied_nm=arr((x[2] for x in truth), 3),
+            voltages_v=arr((x[3] for x in truth), 4) if has_volts else None,
+            d_nm=arr((x[4] for x in truth), 3),
         )
         return RunResult(trace, self.rejected, self.first_rejected_t_s)
 
@@ -150,16 +140,6 @@ def _companion(pipeline: ControlPipeline, rec: _Recorder, sample: Any, truth: An
     return wire.controls(res.controls)
 
 
-def _truth(plant: Plant) -> _Truth:
-    return (
-        plant.q,
-        plant.omega_rad_s,
-        plant.applied_torque_nm,
-        plant.voltages_v,
-        plant.disturbance_nm,
-    )
-
-
 class _Wire:
     """Both ends of the link in one process: the vehicle's messages as objects (never packed),
     turned into the samples the daemon decodes from them (:mod:`.wire`'s roundings), and the
@@ -173,13 +153,14 @@ class _Wire:
     def send(self, msg: Any, droppable: bool) -> None:
         """The vehicle's ``send``: keep the samples, drop the rest (heartbeats, ACKs)."""
         mid = msg.get_msgId()
-        if mid == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU:
+        if mid == _ATT_Q:
+            q = wire.f32x4((msg.q1, msg.q2, msg.q3, msg.q4))
+            p = self.plant  # the ground truth: the SITL's log row for this step
+            truth = (p.q, p.omega_rad_s, p.applied_torque_nm, p.voltages_v, p.disturbance_nm)
+            self.down.append((AttitudeSample(msg.time_boot_ms * 1e-3, q), truth))
+        elif mid == _IMU:
             g = (msg.xgyro, msg.ygyro, msg.zgyro)
             self.down.append((GyroSample(msg.time_usec * 1e-6, wire.f32x3(g)), None))
-        elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            q = wire.f32x4((msg.q1, msg.q2, msg.q3, msg.q4))
-            sample = AttitudeSample(msg.time_boot_ms * 1e-3, q)
-            self.down.append((sample, _truth(self.plant)))
 
     def take(self) -> list[tuple[Any, _Truth | None]]:
         out, self.down = self.down, []
@@ -188,9 +169,8 @@ class _Wire:
     def controls(self, t_s: float, c: Vec3) -> Any:
         """The command answering the sample at ``t_s`` (its time, as the daemon stamps it)."""
         u = [c[0], c[1], c[2], 0.0, 0.0, 0.0, 0.0, 0.0]
-        return self.mav.set_actuator_control_target_encode(
-            wire.time_boot_ms(t_s) * 1000, 0, 1, 1, u
-        )
+        # The class itself: ``set_actuator_control_target_encode`` only calls it.
+        return _SETPOINT(wire.time_boot_ms(t_s) * 1000, 0, 1, 1, u)
 
     def interval(self, msg_id: int, hz: float) -> Any:
         """MAV_CMD_SET_MESSAGE_INTERVAL as the daemon's link sends it (float32 parameters)."""
@@ -199,6 +179,9 @@ class _Wire:
 
 
 _SET_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+_ATT_Q = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+_IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
+_SETPOINT = mavlink.MAVLink_set_actuator_control_target_message
 
 
 def _vehicle(cfg: Config, plant: Plant, link: _Wire, lockstep: bool) -> PlantVehicle:
@@ -288,14 +271,18 @@ def run(
     report_every = max(1, round(0.5 / attitude_s))
     rec = _Recorder()
     k = 0
+    step = vehicle.step
     while True:
-        for _ in range(_exchange(vehicle, wire_, pipeline, rec, net)):
-            k += 1
-            if progress is not None and k % report_every == 0:
-                progress(plant.t_s)
-        if k >= n_cycles:
-            break
-        vehicle.step()
+        # Most plant steps (1 kHz against 250 Hz samples) send nothing: without a link model
+        # there is nothing to exchange then (the wire's own buffer says so).
+        if net is not None or wire_.down:
+            for _ in range(_exchange(vehicle, wire_, pipeline, rec, net)):
+                k += 1
+                if progress is not None and k % report_every == 0:
+                    progress(plant.t_s)
+            if k >= n_cycles:
+                break
+        step()
     if progress is not None:
         progress(plant.t_s)
     return rec.result(vcfg.actuators.kind in ("quanser", "rotor"))

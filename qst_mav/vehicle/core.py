@@ -257,6 +257,11 @@ class VehicleCore:
         """Once per vehicle step: zero torque on offboard loss, disarm when it lasts; an
         OFFBOARD request that saw no setpoint in time is refused."""
         pending = self._pending_mode
+        o = self.offboard
+        # Most steps (disarmed, or setpoints flowing), where Offboard.check says None, without
+        # the call: this runs at the plant's rate.
+        if pending is None and (not self.armed or (not o.lost and not t - o.ref_t > o.loss_s)):
+            return
         if pending is not None and t >= pending[0]:
             self._pending_mode = None
             self._refuse_mode(pending[1], "offboard refused: no setpoints")

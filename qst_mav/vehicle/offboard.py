@@ -39,13 +39,13 @@ class Offboard:
         self.auto_offboard = auto_offboard
         self.mode = MODE_MANUAL
         self.last_setpoint_t: float | None = None  # any well-formed setpoint, armed or not
-        self._ref_t = 0.0  # the loss timer's start: arming or the last setpoint
+        self.ref_t = 0.0  # the loss timer's start: arming or the last setpoint (read-only)
         self.lost = False
         self._lost_t = 0.0
         self._flown = False  # a setpoint was applied since arming
 
     def on_arm(self, t: float) -> None:
-        self._ref_t = t
+        self.ref_t = t
         self.lost = False
         self._flown = False
 
@@ -63,7 +63,7 @@ class Offboard:
 
     def setpoint(self, t: float, armed: bool) -> tuple[bool, bool]:
         """A valid setpoint at ``t``: (apply it, offboard regained)."""
-        self.last_setpoint_t = self._ref_t = t
+        self.last_setpoint_t = self.ref_t = t
         if not armed:
             return False, False
         if self.mode != MODE_OFFBOARD:
@@ -88,7 +88,7 @@ class Offboard:
         if not armed:
             return None
         if not self.lost:
-            if t - self._ref_t > self.loss_s:
+            if t - self.ref_t > self.loss_s:
                 self.lost, self._lost_t = True, t
                 self.mode = MODE_MANUAL
                 return LOST

@@ -147,8 +147,8 @@ class PlantVehicle(VehicleCore):
             c.unsupported_group += 1
             return
         u = m.controls
-        c3 = (u[0], u[1], u[2])
-        ok = all(-1.0 <= v <= 1.0 for v in c3)  # False for NaN
+        c0, c1, c2 = c3 = (u[0], u[1], u[2])
+        ok = -1.0 <= c0 <= 1.0 and -1.0 <= c1 <= 1.0 and -1.0 <= c2 <= 1.0  # False for NaN
         if ok:
             self.setpoint_heard(t)
         if self.lockstep:
@@ -205,9 +205,10 @@ class PlantVehicle(VehicleCore):
             return self.autopilot_version_msg()
         return self.sensors.encode(self.mav, mid, fresh)
 
-    def emit_due(self) -> None:
-        """Send the sensor messages due at the plant's current time."""
-        due = self.schedule.due(self.plant.t_s)
+    def emit_due(self, t: float | None = None) -> None:
+        """Send the sensor messages due at the plant's current time (``t``, when the caller
+        has it at hand)."""
+        due = self.schedule.due(self.plant.t_s if t is None else t)
         if not due:
             return
         msgs: list[Any] | None = None
@@ -236,11 +237,15 @@ class PlantVehicle(VehicleCore):
 
     def step(self) -> None:
         """One plant step, the failsafe, then what is due."""
-        self.plant.step()
+        plant = self.plant
+        plant.step()
         if self.after_step is not None:
             self.after_step()
-        self.check_offboard(self.plant.t_s)
-        self.emit_due()
+        t = plant.t_s
+        self.check_offboard(t)
+        sched = self.schedule
+        if t + sched.eps >= sched.soonest:  # else nothing is due (most steps): no call
+            self.emit_due(t)
 
     def awaiting_answer(self) -> bool:
         """Lockstep: the last attitude sample is not yet answered."""

@@ -34,12 +34,14 @@ class StreamSchedule:
         self.order = tuple(streams)
         self.step_s = step_s
         self.eps = 0.5 * step_s if eps is None else eps
-        self._soonest = 0.0  # no stream is due before this (the fast path of most steps)
+        # Read-only for callers: no stream is due at a ``t`` with ``t + eps < soonest``, so a
+        # caller may skip :meth:`due` then (most steps); every change to a stream lowers it.
+        self.soonest = 0.0
 
     def due(self, t: float) -> list[int]:
         """The streams due at ``t``, in send order; each is rescheduled."""
         eps = self.eps
-        if t + eps < self._soonest:
+        if t + eps < self.soonest:
             return []
         out = []
         soonest = math.inf
@@ -53,7 +55,7 @@ class StreamSchedule:
                     st.next_due = t + st.interval_s
                 out.append(mid)
             soonest = min(soonest, st.next_due)
-        self._soonest = soonest
+        self.soonest = soonest
         return out
 
     def next_due(self, default: float) -> float:
@@ -80,7 +82,7 @@ class StreamSchedule:
             st.interval_s = max(interval_us * 1e-6, self.step_s)
         if st.interval_s is not None:
             st.next_due = min(st.next_due, now + st.interval_s) if st.next_due > now else now
-        self._soonest = -math.inf
+        self.soonest = -math.inf
         return int(mavlink.MAV_RESULT_ACCEPTED)
 
     def set_period(self, mid: int, period_s: float | None, now: float) -> None:
@@ -90,12 +92,12 @@ class StreamSchedule:
         if period_s is not None and st.interval_s is None:
             st.next_due = now
         st.interval_s = period_s
-        self._soonest = -math.inf
+        self.soonest = -math.inf
 
     def hold(self, mid: int, next_due: float) -> None:
         """Put a stream's slot back to ``next_due`` (a sample that could not go out yet)."""
         self.streams[mid].next_due = next_due
-        self._soonest = -math.inf
+        self.soonest = -math.inf
 
     def due_times(self) -> list[float]:
         """When each stream that is on is next due."""
