@@ -20,14 +20,12 @@ _F4 = struct.Struct("<4f")
 
 def f32x3(v: Vec3) -> Vec3:
     """Three floats rounded to float32 and back."""
-    a, b, c = _F3.unpack(_F3.pack(*v))
-    return (a, b, c)
+    return _F3.unpack(_F3.pack(*v))  # a 3-tuple of floats already: no re-tupling
 
 
 def f32x4(v: Quat) -> Quat:
     """Four floats rounded to float32 and back."""
-    a, b, c, d = _F4.unpack(_F4.pack(*v))
-    return (a, b, c, d)
+    return _F4.unpack(_F4.pack(*v))
 
 
 def time_boot_ms(t_s: float) -> int:

@@ -32,6 +32,7 @@ class StreamSchedule:
     def __init__(self, streams: dict[int, Stream], step_s: float, eps: float | None = None) -> None:
         self.streams = streams
         self.order = tuple(streams)
+        self._pairs = tuple(streams.items())  # due()'s loop, without a lookup per stream
         self.step_s = step_s
         self.eps = 0.5 * step_s if eps is None else eps
         # Read-only for callers: no stream is due at a ``t`` with ``t + eps < soonest``, so a
@@ -45,16 +46,18 @@ class StreamSchedule:
             return []
         out = []
         soonest = math.inf
-        for mid in self.order:
-            st = self.streams[mid]
-            if st.interval_s is None:
+        te = t + eps
+        for mid, st in self._pairs:
+            step = st.interval_s
+            if step is None:
                 continue
-            if t + eps >= st.next_due:
-                st.next_due += st.interval_s
-                if st.next_due <= t + eps:
-                    st.next_due = t + st.interval_s
+            if te >= st.next_due:
+                st.next_due += step
+                if st.next_due <= te:
+                    st.next_due = t + step
                 out.append(mid)
-            soonest = min(soonest, st.next_due)
+            if st.next_due < soonest:
+                soonest = st.next_due
         self.soonest = soonest
         return out
 
