@@ -72,8 +72,33 @@ def quantize_attitude(q: Quat, counts_per_rev: int) -> Quat:
 
     ``attitude_from_encoder_counts(*encoder_counts(q, n), n)`` with the count and angle steps
     written out (the SITL's encoders run it on every attitude sample), the same arithmetic:
-    bit-identical (tests/test_plant.py)."""
-    roll, pitch, yaw = quat.to_euler(q)
+    bit-identical (tests/test_plant.py). ``quat.to_euler`` and ``quat.from_euler`` are written
+    out too (their normalization and its errors included), but for the gimbal-lock branch."""
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not math.isfinite(n) or n < 1e-12:
+        quat.normalize(q)  # raises QuaternionError with its message
+    s = 1.0 / n
+    w, x, y, z = q[0] * s, q[1] * s, q[2] * s, q[3] * s
+    sinp = 2.0 * (w * y - x * z)
+    if sinp >= 1.0 - quat.GIMBAL_LOCK_TOL or sinp <= -1.0 + quat.GIMBAL_LOCK_TOL:
+        roll, pitch, yaw = quat.to_euler(q)
+    else:
+        roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+        pitch = math.asin(sinp)
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     k = counts_per_rev / (2.0 * math.pi)
     r = 2.0 * math.pi / counts_per_rev
-    return quat.from_euler(round(roll * k) * r, round(pitch * k) * r, round(yaw * k) * r)
+    hr, hp, hy = (
+        0.5 * (round(roll * k) * r),
+        0.5 * (round(pitch * k) * r),
+        0.5 * (round(yaw * k) * r),
+    )
+    cr, sr = math.cos(hr), math.sin(hr)
+    cp, sp = math.cos(hp), math.sin(hp)
+    cy, sy = math.cos(hy), math.sin(hy)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )

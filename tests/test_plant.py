@@ -30,6 +30,7 @@ from qst_mav.sitl.plant import (
     quantize_angle,
     quantize_attitude,
 )
+from qst_mav.sitl.plant.sensors import rotated
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -471,3 +472,12 @@ def test_rk4_step_is_the_generic_rk4_of_f_bit_for_bit() -> None:
         u = tuple(rng.standard_normal(3).tolist())
         h = (1e-3, 2.5e-4, 0.004, 0.0037)[i % 4]
         assert rk4_step(0.0, x, u, p, h) == generic(x, u, p, h)  # type: ignore[arg-type]
+
+
+@given(
+    st.tuples(*[st.floats(-1.0, 1.0)] * 4),
+    st.tuples(*[st.floats(-4.0, 4.0)] * 3) | st.tuples(*[st.floats(-1e-8, 1e-8)] * 3),
+)
+def test_sensor_rotation_is_the_composition_bit_for_bit(q, r):
+    """The attitude sensor's written-out noise rotation is ``q * from_rotvec(r)``."""
+    assert rotated(q, *r) == quat.mul(q, quat.from_rotvec(r))

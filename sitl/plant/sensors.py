@@ -42,6 +42,26 @@ class DelayLine:
         return self._history[0]
 
 
+def rotated(q: Quat, r0: float, r1: float, r2: float) -> Quat:
+    """``quat.mul(q, quat.from_rotvec((r0, r1, r2)))`` written out, the same arithmetic (the
+    attitude sensor runs it on every sample; tests/test_plant.py checks it bit for bit)."""
+    x, y, z = 0.5 * r0, 0.5 * r1, 0.5 * r2
+    a = math.sqrt(x * x + y * y + z * z)
+    if a < 1e-8:  # quat.exp's Taylor branch
+        k = 1.0 - a * a / 6.0
+        bw, bx, by, bz = 1.0 - 0.5 * a * a, x * k, y * k, z * k
+    else:
+        k = math.sin(a) / a
+        bw, bx, by, bz = math.cos(a), x * k, y * k, z * k
+    aw, ax, ay, az = q
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
 class AttitudeSensor:
     """True q rotated by white noise of ``attitude_noise_rad`` per body axis, then quantized
     by the encoders (``encoder_counts_per_rev``; 0: no quantization)."""
@@ -56,7 +76,7 @@ class AttitudeSensor:
         if self.noise_rad > 0.0:
             n = self._noise.next3()
             s = self.noise_rad
-            q = quat.mul(q, quat.from_rotvec((s * n[0], s * n[1], s * n[2])))
+            q = rotated(q, s * n[0], s * n[1], s * n[2])
         if self.counts_per_rev > 0:
             q = quantize_attitude(q, self.counts_per_rev)
         return AttitudeSample(t_s, q)
