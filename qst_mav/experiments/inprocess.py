@@ -12,9 +12,11 @@ rounding of the float32 arithmetic (``tests/test_experiment_transport.py`` state
 
 from __future__ import annotations
 
+import gc
 import itertools
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -236,6 +238,21 @@ def _exchange(
     return cycles
 
 
+@contextmanager
+def _collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off for the loop, as it was after. The loop makes no
+    reference cycles (a run leaves the same unreachable objects, all from its set-up, for any
+    length), but the collector's passes, every few hundred allocations, walk the growing trace
+    each time: 3-4 % of the run. Its garbage is collected as usual once the collector is back."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def run(
     cfg: Config,
     *,
@@ -272,17 +289,18 @@ def run(
     rec = _Recorder()
     k = 0
     step = vehicle.step
-    while True:
-        # Most plant steps (1 kHz against 250 Hz samples) send nothing: without a link model
-        # there is nothing to exchange then (the wire's own buffer says so).
-        if net is not None or wire_.down:
-            for _ in range(_exchange(vehicle, wire_, pipeline, rec, net)):
-                k += 1
-                if progress is not None and k % report_every == 0:
-                    progress(plant.t_s)
-            if k >= n_cycles:
-                break
-        step()
+    with _collector_paused():
+        while True:
+            # Most plant steps (1 kHz against 250 Hz samples) send nothing: without a link
+            # model there is nothing to exchange then (the wire's own buffer says so).
+            if net is not None or wire_.down:
+                for _ in range(_exchange(vehicle, wire_, pipeline, rec, net)):
+                    k += 1
+                    if progress is not None and k % report_every == 0:
+                        progress(plant.t_s)
+                if k >= n_cycles:
+                    break
+            step()
     if progress is not None:
         progress(plant.t_s)
     return rec.result(vcfg.actuators.kind in ("quanser", "rotor"))
