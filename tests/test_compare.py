@@ -351,3 +351,17 @@ def test_controller_variants_fly_another_configs_gains(capsys: pytest.CaptureFix
         assert main(["compare", "--controllers", bad, "--out", "/nonexistent/x"]) == 2
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and bad in err, err
+
+
+def test_overrides_go_on_last_over_a_variants_own_controller_keys() -> None:
+    """``bench sta_noise --set controller.k3=...`` on a variant: the override wins on both
+    sides, the rest of the variant's law stays."""
+    spec = spec_of("motor-lag-4x", 0, 1.0)  # a scenario with a separate vehicle config
+    task = Task("sta-designed", "motor-lag-4x", 0, 1.0)
+    plain, _ = configs(task, spec)
+    ov = {"controller.k3": [1.0, 2.0, 3.0], "sensors.encoder_counts_per_rev": 4096}
+    cfg, vehicle = configs(task, spec, ov)
+    assert cfg.controller.k3 == (1.0, 2.0, 3.0) != plain.controller.k3
+    assert cfg.controller.k4 == plain.controller.k4 and cfg.controller.discretization == "proper"
+    assert cfg.sensors.encoder_counts_per_rev == vehicle.sensors.encoder_counts_per_rev == 4096
+    assert vehicle.actuators.time_constant_s == 4 * cfg.actuators.time_constant_s

@@ -9,15 +9,13 @@ flies SCENARIO as the comparison does, and again with each ``--set`` change appl
 sides (e.g. ``disturbance.constant_nm=[0,0,0]``, ``sensors.encoder_counts_per_rev=1000000``),
 and prints per run: the steady error (largest error over the last 2 s), the mean error over
 the last 2 s, the torque total variation over the run and over its last 10 s per axis, and
-the RMS of the sliding variable s over the last 10 s (rad/s). A change to a ``[controller]``
-key does nothing to a variant, which takes every controller key from its CONFIG: use a
-variant configuration for those.
+the RMS of the sliding variable s over the last 10 s (rad/s). A change goes on last, over the
+scenario's and the controller's own keys, so ``controller.k3=[...]`` changes a variant too.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 
 import numpy as np
@@ -27,13 +25,7 @@ from qst_mav.experiments import metrics as em
 
 
 def fly(task: runs.Task, extra: dict[str, object]) -> dict[str, object]:
-    spec = runs.spec_of(task.scenario, task.seed, task.duration_s)
-    spec = dataclasses.replace(
-        spec,
-        changes={**spec.changes, **extra},
-        plant_changes={**spec.plant_changes, **extra} if spec.plant_changes else {},
-    )
-    tr, vehicle, spec = runs.fly(task, spec)
+    tr, vehicle, spec = runs.fly(task, None, extra)
     row = metrics.row(tr, vehicle, spec)
     late = tr.t_s >= tr.t_s[-1] - 10.0
     return {

@@ -128,27 +128,33 @@ def controller_changes(name: str) -> dict[str, Any]:
     return changes
 
 
-def configs(task: Task, spec: Spec) -> tuple[Config, Config]:
-    """The companion's configuration and the vehicle's for one run."""
+def configs(
+    task: Task, spec: Spec, overrides: dict[str, Any] | None = None
+) -> tuple[Config, Config]:
+    """The companion's configuration and the vehicle's for one run; ``overrides`` (dotted keys)
+    go on both last, over the scenario's and the controller's own changes."""
     source = configfile.shipped_config(spec.base)
     raw = configfile.read_raw(source)
-    both = {**spec.changes, **controller_changes(task.controller)}
+    both = {**spec.changes, **controller_changes(task.controller), **(overrides or {})}
     if not any(k == "disturbance.pulses" for k in spec.plant_changes):
         both["disturbance.pulses"] = []  # the shipped rig file carries the paper's pulses
     label = f"{source} [{task.controller}, {task.scenario}]"
     cfg = config.load_dict(configfile.edit(raw, both), label)
     if not spec.plant_changes:
         return cfg, cfg
-    vehicle = configfile.edit(raw, {**both, **spec.plant_changes})
+    vehicle = configfile.edit(raw, {**both, **spec.plant_changes, **(overrides or {})})
     return cfg, config.load_dict(vehicle, label + " (vehicle)")
 
 
-def fly(task: Task, spec: Spec | None = None) -> tuple[Trace, Config, Spec]:
+def fly(
+    task: Task, spec: Spec | None = None, overrides: dict[str, Any] | None = None
+) -> tuple[Trace, Config, Spec]:
     """Fly one task in process; its trace (ground truth per cycle), vehicle config, spec.
-    ``spec`` overrides the task's scenario spec (a variant of it, as ``bench sta_noise``)."""
+    ``spec`` replaces the task's scenario spec; ``overrides`` as in :func:`configs` (one
+    change to an otherwise equal run, as ``bench sta_noise`` flies them)."""
     if spec is None:
         spec = spec_of(task.scenario, task.seed, task.duration_s)
-    cfg, vehicle = configs(task, spec)
+    cfg, vehicle = configs(task, spec, overrides)
     res = inprocess.run(
         cfg,
         reference_spec=spec.reference,
