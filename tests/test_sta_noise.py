@@ -115,3 +115,19 @@ def test_rig_constant_disturbance_is_rejected_to_the_noise_floor():
     without = _rig_steady_error_deg({})
     assert with_d < 0.05, with_d
     assert abs(with_d - without) < 0.2 * 0.044, (with_d, without)
+
+
+def test_bench_sta_noise_set_changes_a_variants_law(capsys: pytest.CaptureFixture[str]) -> None:
+    """``qst-mav bench sta_noise``: one row per change, the change applied over the variant's
+    own [controller] keys (it once was silently overridden by them)."""
+    import json
+
+    from qst_mav.cli import main
+
+    argv = ["bench", "sta_noise", "--controllers", "sta-designed", "--scenario", "pulses"]
+    argv += ["--seeds", "1", "--set", "controller.perturbation_filter_s=0.08"]
+    assert main(argv) == 0
+    base, changed = (json.loads(ln) for ln in capsys.readouterr().out.splitlines())
+    assert changed["change"] == {"controller.perturbation_filter_s": 0.08}
+    assert base["pulse_peak_deg"] > 0.5 and changed["pulse_peak_deg"] > 0.5
+    assert changed["tv_nm"] != base["tv_nm"]

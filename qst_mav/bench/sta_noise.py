@@ -7,7 +7,8 @@
 For each controller (``qst-mav compare`` names, variants ``KIND@CONFIG`` included) and seed,
 flies SCENARIO as the comparison does, and again with each ``--set`` change applied to both
 sides (e.g. ``disturbance.constant_nm=[0,0,0]``, ``sensors.encoder_counts_per_rev=1000000``),
-and prints per run: the steady error (largest error over the last 2 s), the mean error over
+and prints per run: the settling time and, with pulses, their peak and recovery (when
+defined), the steady error (largest error over the last 2 s), the mean error over
 the last 2 s, the torque total variation over the run and over its last 10 s per axis, and
 the RMS of the sliding variable s over the last 10 s (rad/s). A change goes on last, over the
 scenario's and the controller's own keys, so ``controller.k3=[...]`` changes a variant too.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 import numpy as np
 
@@ -28,13 +30,20 @@ def fly(task: runs.Task, extra: dict[str, object]) -> dict[str, object]:
     tr, vehicle, spec = runs.fly(task, None, extra)
     row = metrics.row(tr, vehicle, spec)
     late = tr.t_s >= tr.t_s[-1] - 10.0
+    extra_keys = ("settling_time_s", "pulse_peak_deg", "pulse_recovery_s")
+    shown = {k: round(row[k], 4) for k in extra_keys if _finite(row.get(k))}
     return {
+        **shown,
         "steady_error_deg": round(row["steady_error_deg"], 4),
         "final_error_deg": round(row["final_error_deg"], 4),
         "tv_nm": round(row["torque_tv_nm"], 1),
         "tv_last10s_nm": [round(x, 2) for x in em.total_variation(tr.tau_nm[late])],
         "s_rms_last10s": [round(float(x), 5) for x in np.sqrt(np.mean(tr.s[late] ** 2, axis=0))],
     }
+
+
+def _finite(x: object) -> bool:
+    return isinstance(x, float) and math.isfinite(x)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
