@@ -97,6 +97,17 @@ def test_set_interval_keeps_the_phase_and_off_and_default():
     assert s.set_interval(1, math.nan, 0.06) == mavlink.MAV_RESULT_DENIED
 
 
+def test_soonest_falls_when_a_stream_is_switched_on_or_held():
+    s = StreamSchedule({1: Stream.of(0.02), 2: Stream.of(None)}, 0.001)
+    assert s.due(0.0) == [1] and s.soonest == pytest.approx(0.02)
+    s.set_interval(2, 1000, 0.005)  # on now: due at once
+    assert s.soonest <= 0.005 and s.due(0.005) == [2]
+    s.set_interval(2, -1, 0.006)
+    assert s.due(0.006) == [] and s.soonest == pytest.approx(0.02)
+    s.hold(1, 0.007)  # a slot put back earlier
+    assert s.soonest <= 0.007 and s.due(0.007) == [1]
+
+
 def _vehicle(sim_state_us: float) -> tuple[Plant, PlantVehicle, list]:
     cfg = config.load(CONFIGS / "free_body.toml")
     plant = Plant.from_config(cfg, np.random.default_rng(5))
