@@ -12,11 +12,8 @@ rounding of the float32 arithmetic (``tests/test_experiment_transport.py`` state
 
 from __future__ import annotations
 
-import gc
-import itertools
 import math
-from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -70,12 +67,21 @@ def build_pipeline(cfg: Config, reference_spec: str, controller: str) -> Control
     return ControlPipeline.from_config(cfg, reference)
 
 
+# A trace row's floats, in the order :meth:`_Recorder.row` writes them: (name, width).
+_ROW = (
+    ("t_s", 1), ("q", 4), ("q_d", 4), ("omega_rad_s", 3), ("omega_d_rad_s", 3), ("tau_nm", 3),
+    ("s", 3), ("tau_applied_nm", 3), ("voltages_v", 4), ("d_nm", 3), ("sat_mask", 1),
+)  # fmt: skip
+_ROW_WIDTH = sum(w for _, w in _ROW)
+
+
 class _Recorder:
-    """The trace being filled, one row per controlled cycle, and the refused samples. A cycle
-    keeps its (time, truth, result) as they are; the columns are built once at the end."""
+    """The trace being filled, one row per controlled cycle, and the refused samples. The rows
+    go into one flat list of floats: nothing the garbage collector tracks piles up (tuples or
+    results kept per cycle made its passes walk the whole trace, 1-10 % of a run)."""
 
     def __init__(self) -> None:
-        self.rows: list[tuple[float, _Truth, CycleResult]] = []
+        self.flat: list[float] = []
         self.rejected: dict[str, int] = {}
         self.first_rejected_t_s: float | None = None
 
@@ -87,36 +93,30 @@ class _Recorder:
     def row(self, t_s: float, truth: _Truth, res: CycleResult) -> None:
         """A row of the daemon's cycles.csv (it logs every cycle that ran, also those on a
         refused estimator update), joined with the ground truth."""
-        assert res.ref is not None
-        self.rows.append((t_s, truth, res))
+        ref, st = res.ref, res.status
+        assert ref is not None
+        q, w, tau_applied, volts, d = truth
+        s = st.s if st is not None else _NAN3
+        self.flat.extend(
+            (t_s, *q, *ref.q_d, *w, *ref.omega_d_rad_s, *res.tau_cmd_nm, *s, *tau_applied,
+             *volts, *d, res.sat_mask)
+        )  # fmt: skip
 
     def result(self, has_volts: bool) -> RunResult:
-        rows = self.rows
-        n = len(rows)
+        n = len(self.flat) // _ROW_WIDTH
         if not n:
             raise ValueError("the pipeline controlled no cycle: nothing to record")
-
-        def arr(vals: Iterable[tuple[float, ...]], width: int) -> npt.NDArray[np.float64]:
-            # Every row has ``width`` floats: np.array(vals) without its per-row checks.
-            flat = itertools.chain.from_iterable(vals)
-            return np.fromiter(flat, dtype=np.float64, count=n * width).reshape(n, width)
-
-        truth = [r[1] for r in rows]
-        res = [r[2] for r in rows]
-        refs = [r.ref for r in res if r.ref is not None]
-        sat = [(m & 1, m & 2, m & 4) for m in (r.sat_mask for r in res)]
+        rows = np.array(self.flat, dtype=np.float64).reshape(n, _ROW_WIDTH)
+        cols: dict[str, npt.NDArray[np.float64]] = {}
+        i = 0
+        for name, width in _ROW:
+            cols[name] = np.ascontiguousarray(rows[:, i] if width == 1 else rows[:, i : i + width])
+            i += width
+        mask = cols.pop("sat_mask").astype(np.int64)
         trace = Trace(
-            t_s=np.fromiter((r[0] for r in rows), dtype=np.float64, count=n),
-            q=arr((x[0] for x in truth), 4),
-            q_d=arr((f.q_d for f in refs), 4),
-            omega_rad_s=arr((x[1] for x in truth), 3),
-            omega_d_rad_s=arr((f.omega_d_rad_s for f in refs), 3),
-            tau_nm=arr((r.tau_cmd_nm for r in res), 3),
-            s=arr((r.status.s if r.status is not None else _NAN3 for r in res), 3),
-            saturated=np.array(sat, dtype=bool).reshape(n, 3),
-            tau_applied_nm=arr((x[2] for x in truth), 3),
-            voltages_v=arr((x[3] for x in truth), 4) if has_volts else None,
-            d_nm=arr((x[4] for x in truth), 3),
+            saturated=np.stack([(mask & b) != 0 for b in (1, 2, 4)], axis=1),
+            **{k: v for k, v in cols.items() if k != "voltages_v"},
+            voltages_v=cols["voltages_v"] if has_volts else None,
         )
         return RunResult(trace, self.rejected, self.first_rejected_t_s)
 
@@ -238,21 +238,6 @@ def _exchange(
     return cycles
 
 
-@contextmanager
-def _collector_paused() -> Iterator[None]:
-    """Python's cyclic garbage collector off for the loop, as it was after. The loop makes no
-    reference cycles (a run leaves the same unreachable objects, all from its set-up, for any
-    length), but the collector's passes, every few hundred allocations, walk the growing trace
-    each time: 3-4 % of the run. Its garbage is collected as usual once the collector is back."""
-    was = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was:
-            gc.enable()
-
-
 def run(
     cfg: Config,
     *,
@@ -289,18 +274,17 @@ def run(
     rec = _Recorder()
     k = 0
     step = vehicle.step
-    with _collector_paused():
-        while True:
-            # Most plant steps (1 kHz against 250 Hz samples) send nothing: without a link
-            # model there is nothing to exchange then (the wire's own buffer says so).
-            if net is not None or wire_.down:
-                for _ in range(_exchange(vehicle, wire_, pipeline, rec, net)):
-                    k += 1
-                    if progress is not None and k % report_every == 0:
-                        progress(plant.t_s)
-                if k >= n_cycles:
-                    break
-            step()
+    while True:
+        # Most plant steps (1 kHz against 250 Hz samples) send nothing: without a link model
+        # there is nothing to exchange then (the wire's own buffer says so).
+        if net is not None or wire_.down:
+            for _ in range(_exchange(vehicle, wire_, pipeline, rec, net)):
+                k += 1
+                if progress is not None and k % report_every == 0:
+                    progress(plant.t_s)
+            if k >= n_cycles:
+                break
+        step()
     if progress is not None:
         progress(plant.t_s)
     return rec.result(vcfg.actuators.kind in ("quanser", "rotor"))
