@@ -56,7 +56,7 @@ class PlantMessages:
         return self._gyro.omega_rad_s
 
     def encode(self, mav: Any, mid: int, fresh: bool) -> Any:
-        if mid == MSG_ATTITUDE_QUATERNION or mid == MSG_ATTITUDE:
+        if mid in (MSG_ATTITUDE_QUATERNION, MSG_ATTITUDE):
             att = self.attitude(fresh)
             w = self.rates(fresh)
             ms = round(att.t_s * 1000.0)

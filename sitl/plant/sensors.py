@@ -12,7 +12,6 @@ from collections import deque
 
 import numpy as np
 
-from qst_mav import quat
 from qst_mav.config import SensorConfig
 from qst_mav.encoder_model import quantize_attitude
 from qst_mav.samples import AttitudeSample, GyroSample
