@@ -391,3 +391,20 @@ def test_the_simulators_stream_sim_state_with_the_true_attitude(peer: Peer) -> N
     dot = abs(sum(a * b for a, b in zip(q, (att.q1, att.q2, att.q3, att.q4), strict=True)))
     assert math.degrees(2.0 * math.acos(min(1.0, dot))) < 1.0
     assert all(math.isfinite(v) for v in (sim.xgyro, sim.ygyro, sim.zgyro))
+
+
+def test_mavlink_ftp_is_refused_at_once_with_a_nak(peer: Peer) -> None:
+    """No file server: an FTP request (OpenFileRO of MAVProxy's parameter file, seq 7) gets
+    its NAK (seq 8, the request's opcode, ERR_UnknownCommand) at once, so a ground station
+    falls back to the parameter protocol; AUTOPILOT_VERSION does not claim FTP."""
+    name = b"@PARAM/param.pck?withdefaults=1"
+    req = [7, 0, 0, 4, len(name), 0, 0, 0, 0, 0, 0, 0, *name]
+    req += [0] * (251 - len(req))
+    peer.send(peer.mav.file_transfer_protocol_encode(0, 1, 1, req))
+    nak = peer.wait_for(_type("FILE_TRANSFER_PROTOCOL"), 2.0)
+    assert nak is not None and (nak.target_system, nak.target_component) == (255, 190)
+    p = list(nak.payload)
+    assert (p[0] | p[1] << 8, p[3], p[4], p[5], p[12]) == (8, 129, 1, 4, 7)
+    assert peer.command(REQUEST, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == ACCEPTED
+    av = peer.wait_for(_type("AUTOPILOT_VERSION"))
+    assert av is not None and not av.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_FTP

@@ -174,3 +174,20 @@ def test_an_offboard_request_waits_briefly_for_the_first_setpoint():
     texts = [m.text for m in out[i:] if hasattr(m, "get_type") and m.get_type() == "STATUSTEXT"]
     assert "offboard refused: no setpoints" in texts
     assert v.counters.mode_refused == 1
+
+
+def test_ftp_nak_wraps_the_sequence_and_reads_a_short_request() -> None:
+    from qst_mav.vehicle.protocol import FTP_OP_NAK, FTP_PAYLOAD_LEN, ftp_nak
+
+    nak = ftp_nak([0xFF, 0xFF, 3, 5], error=10)
+    assert len(nak) == FTP_PAYLOAD_LEN and all(0 <= b <= 255 for b in nak)
+    assert (nak[0], nak[1], nak[2], nak[3], nak[4], nak[5], nak[12]) == (
+        0,
+        0,
+        3,
+        FTP_OP_NAK,
+        1,
+        5,
+        10,
+    )
+    assert ftp_nak([])[:6] == [1, 0, 0, FTP_OP_NAK, 1, 0]

@@ -36,6 +36,7 @@ from qst_mav.vehicle.protocol import (
     PARAM_MESSAGES,
     SEVERITY,
     SYSTEM_ID,
+    ftp_nak,
 )
 
 Send = Callable[[Any, bool], object]  # (message, droppable)
@@ -177,6 +178,16 @@ class VehicleCore:
                 self.params.handle(m)
         elif mid == _M.MAVLINK_MSG_ID_HEARTBEAT:
             self.on_peer_heartbeat(m, t)
+        elif mid == _M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL and self.for_us(m, broadcast=True):
+            self._ftp_refused(m)
+
+    def _ftp_refused(self, m: Any) -> None:
+        """No MAVLink FTP here: every request gets its NAK (protocol.ftp_nak)."""
+        self.counters.ftp_refused += 1
+        nak = ftp_nak(m.payload)
+        self.emit(
+            self.mav.file_transfer_protocol_encode(0, m.get_srcSystem(), m.get_srcComponent(), nak)
+        )
 
     def _set_mode_message(self, m: Any, t: float) -> None:
         # SET_MODE has no answer of its own; PX4 acknowledges it as MAV_CMD_DO_SET_MODE.

@@ -25,6 +25,7 @@ class Counters:
     arming_refused: int = 0  # a pre-arm check failed
     mode_refused: int = 0  # OFFBOARD without setpoints, or a mode this vehicle lacks
     failsafe_disarms: int = 0  # offboard lost for QST_OBL_DISARM seconds
+    ftp_refused: int = 0  # MAVLink FTP requests answered with a NAK (no file server)
 
     def summary(self) -> str:
         return " ".join(f"{f.name}={getattr(self, f.name)}" for f in fields(self))

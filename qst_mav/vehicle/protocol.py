@@ -48,3 +48,22 @@ PARAM_MESSAGES = frozenset(
 def u16(n: int) -> int:
     """A counter as a uint16 field (saturating)."""
     return n if n < 65535 else 65535
+
+
+# MAVLink FTP (FILE_TRANSFER_PROTOCOL's payload: seq u16, session, opcode, size, req_opcode,
+# burst_complete, padding, offset u32, then data). This vehicle has no file server; it says so
+# at once, so a ground station that tries FTP first (MAVProxy's parameter download) falls back
+# to the parameter protocol instead of waiting out its FTP timeouts.
+FTP_OP_NAK = 129
+FTP_ERR_UNKNOWN_COMMAND = 7
+FTP_HEADER_LEN = 12
+FTP_PAYLOAD_LEN = 251
+
+
+def ftp_nak(request: bytes | list[int], error: int = FTP_ERR_UNKNOWN_COMMAND) -> list[int]:
+    """The NAK payload answering the FTP request payload ``request``: the request's seq + 1,
+    its session, opcode NAK, size 1, the request's opcode, and the error code as data."""
+    req = bytes(request[:FTP_HEADER_LEN]).ljust(FTP_HEADER_LEN, b"\0")
+    seq = (req[0] | req[1] << 8) + 1 & 0xFFFF
+    head = [seq & 0xFF, seq >> 8, req[2], FTP_OP_NAK, 1, req[3], 0, 0, 0, 0, 0, 0]
+    return head + [error] + [0] * (FTP_PAYLOAD_LEN - FTP_HEADER_LEN - 1)
