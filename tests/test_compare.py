@@ -365,3 +365,16 @@ def test_overrides_go_on_last_over_a_variants_own_controller_keys() -> None:
     assert cfg.controller.k4 == plain.controller.k4 and cfg.controller.discretization == "proper"
     assert cfg.sensors.encoder_counts_per_rev == vehicle.sensors.encoder_counts_per_rev == 4096
     assert vehicle.actuators.time_constant_s == 4 * cfg.actuators.time_constant_s
+
+
+def _blas_threads(_task: object) -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    return [p["num_threads"] for p in threadpool_info() if p.get("user_api") == "blas"]
+
+
+def test_local_pool_workers_run_one_blas_thread() -> None:
+    """A worker per core already: BLAS threads would only spin on the other workers' cores
+    (qst_mav.blas), as Dask's workers are set up too."""
+    got = [r for _, r in engines.local(_blas_threads, [0, 1], workers=2)]
+    assert len(got) == 2 and all(r and set(r) == {1} for r in got), got

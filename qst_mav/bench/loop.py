@@ -19,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from qst_mav import blas
 from qst_mav.compare import campaign, engines
 from qst_mav.compare.runs import Task, fly
 from qst_mav.compare.scenarios import SCENARIOS
@@ -38,6 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _loop(controller: str, duration_s: float, repeat: int) -> None:
+    blas.single_thread()  # as a campaign worker runs: per core means one core
     task = Task(controller, "stabilize", 0, duration_s)
     fly(Task(controller, "stabilize", 0, 0.2))  # imports and caches
     walls, cpus = [], []

@@ -15,6 +15,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from contextlib import contextmanager
 from typing import Any
 
+from qst_mav import blas
 from qst_mav.errors import QstMavError
 
 ENGINES = ("local", "dask")
@@ -25,10 +26,12 @@ class EngineError(QstMavError, RuntimeError):
     """An engine that cannot run (Dask not installed, a scheduler not reachable)."""
 
 
-def _ignore_sigint() -> None:
+def _worker_init() -> None:
     # Ctrl-C goes to the whole foreground process group: the parent handles it, workers
     # finish or are abandoned, and none prints a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # One BLAS thread per worker, as Dask's workers have: a worker per core already.
+    blas.single_thread()
 
 
 def workers_default() -> int:
@@ -40,7 +43,7 @@ def local(fn: Fn, tasks: Sequence[Any], workers: int | None = None) -> Iterator[
     if not tasks:
         return
     n = min(workers or workers_default(), len(tasks))
-    pool = ProcessPoolExecutor(max_workers=n, initializer=_ignore_sigint)
+    pool = ProcessPoolExecutor(max_workers=n, initializer=_worker_init)
     try:
         pending: dict[Future[Any], Any] = {pool.submit(fn, t): t for t in tasks}
         while pending:

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from qst_mav import blas
 from qst_mav.control.factory import reference_from_config
 from qst_mav.daemon.lifetime import (
     DEFAULT_GIVE_UP_S,
@@ -161,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
     connect = check_args(args, cfg)
     try:
         set_realtime(args.rt_priority, args.cpu)
+        blas.single_thread()  # no BLAS threads spinning on the autopilot's cores
         summary = run_daemon(
             cfg,
             connect=connect,
