@@ -148,7 +148,10 @@ def from_euler(roll: float, pitch: float, yaw: float) -> Quat:
     )
 
 
-GIMBAL_LOCK_TOL = 1e-9
+# |sin(pitch)| within this of 1 is gimbal lock. The lock branch drops a pitch deviation of up
+# to sqrt(2 TOL) (4.5e-7 rad here; 1e-9 lost 4.5e-5 rad, which hypothesis found); above it
+# the general formula's atan2 arguments are ~sqrt(TOL) against 1e-16 rounding: ~1e-9 rad.
+GIMBAL_LOCK_TOL = 1e-13
 
 
 def to_euler(q: Quat) -> Vec3:

@@ -157,6 +157,7 @@ def test_skew_is_cross_product():
 
 @given(st.lists(quats, min_size=1, max_size=5), st.lists(quats, min_size=5, max_size=5))
 @example(a=[quat.normalize((0.0, 1.0, 0.0, 1.0))], b=[(0.0, 0.0, 0.0, 1.0)] * 5)  # gimbal lock
+@example(a=[quat.normalize((0.0, 1.0, 1e-05, 1.0))], b=[(0.0, 0.0, 0.0, 1.0)] * 5)  # 1e-5 from it
 def test_batched_versions_match_single(a, b):
     a = (a * 5)[:5]
     A, B = np.array(a), np.array(b)
