@@ -12,7 +12,8 @@ from test_control import PAPER_GAINS, PAPER_Q0, simulate
 from qst_mav import config, quat
 from qst_mav.control import EulerSuperTwistingController, SuperTwistingController
 from qst_mav.control.euler_baseline import body_to_euler_rates
-from qst_mav.control.reference import Hold, Sine, euler_rates_to_body
+from qst_mav.control.reference import Hold, Sine
+from qst_mav.quat import euler_rates_to_body
 
 FREE = config.load(str(CONFIGS / "free_body.toml"))
 J = FREE.plant.inertia_kg_m2

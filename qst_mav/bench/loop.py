@@ -39,7 +39,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _loop(controller: str, duration_s: float, repeat: int) -> None:
-    blas.single_thread()  # as a campaign worker runs: per core means one core
     task = Task(controller, "stabilize", 0, duration_s)
     fly(Task(controller, "stabilize", 0, 0.2))  # imports and caches
     walls, cpus = [], []
@@ -94,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
     )
     print(" cycles per CPU s |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
+    blas.single_thread()  # as a campaign worker runs: per core means one core
     for c in controllers:
         _loop(c, args.duration, args.repeat)
     if args.campaign:

@@ -17,7 +17,7 @@ Derafa, Benallegue and Fridman 2012) do:
 * sliding variable ``s = e' + Lambda e`` (eq 17 with Euler errors), the law
   ``eta''_cmd = eta''_d - Lambda e' + z`` and the torque
   ``tau = omega x J omega + J (W(eta) eta''_cmd + W'(eta, eta') eta')``, where W is the
-  Euler-rate map (:func:`qst_mav.control.reference.euler_rates_to_body`) whose rank drops
+  Euler-rate map (:func:`qst_mav.quat.euler_rates_to_body`) whose rank drops
   at pitch = +/-90 deg, so roll and yaw accelerations can no longer be told apart.
 
 Nothing here is staged: away from pitch = +/-90 deg it converges like the quaternion law;

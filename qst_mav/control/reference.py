@@ -106,23 +106,6 @@ class Step:
         return RefSample(self.q_to if t_s >= self.t_step_s else self.q_from, ZERO3, ZERO3)
 
 
-def euler_rates_to_body(
-    roll: float, pitch: float, droll: float, dpitch: float, dyaw: float
-) -> Vec3:
-    """ZYX Euler-angle rates to body rates, ``omega = W(roll, pitch) (roll', pitch', yaw')``.
-
-    W is regular everywhere; its inverse (body rates to Euler rates) has ``1/cos(pitch)`` and is
-    singular at pitch = +/-90 deg (see :mod:`qst_mav.control.euler_baseline`).
-    """
-    sr, cr = math.sin(roll), math.cos(roll)
-    sp, cp = math.sin(pitch), math.cos(pitch)
-    return (
-        droll - sp * dyaw,
-        cr * dpitch + sr * cp * dyaw,
-        -sr * dpitch + cr * cp * dyaw,
-    )
-
-
 def euler_accels_to_body(
     roll: float,
     pitch: float,
@@ -193,7 +176,7 @@ class Sine:
         # of the Euler-angle rotation alone.
         return RefSample(
             q_d,
-            euler_rates_to_body(r, p, dr, dp, dy),
+            quat.euler_rates_to_body(r, p, dr, dp, dy),
             euler_accels_to_body(r, p, dr, dp, dy, ddr, ddp, ddy),
         )
 
