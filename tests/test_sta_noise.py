@@ -15,10 +15,11 @@ import pytest
 from support import CONFIGS
 
 from qst_mav import config, configfile, quat
+from qst_mav.bench.discretizations import fly_hold
 from qst_mav.control.factory import controller_from_config
 from qst_mav.control.reference import Hold
 from qst_mav.control.supertwisting import SuperTwistingController
-from qst_mav.experiments import inprocess, metrics
+from qst_mav.experiments import metrics
 
 H = 0.004
 J = (0.0552, 0.0552, 0.110)
@@ -93,15 +94,7 @@ def test_designed_config_flies_the_filter_from_the_designer():
 def _rig_steady_error_deg(changes: dict[str, object]) -> float:
     """The designed config through the pipeline (rig model, encoders, the estimator) from the
     paper's start, 20 s: the largest error over the last 2 s (the comparison's steady error)."""
-    raw = configfile.read_raw(CONFIGS / "quanser_3dof_designed.toml")
-    cfg = config.load_dict(configfile.edit(raw, {"disturbance.pulses": [], **changes}))
-    tr = inprocess.run(
-        cfg,
-        reference_spec="hold",
-        initial_q=cfg.experiment.initial_attitude,
-        duration_s=20.0,
-        seed=0,
-    ).trace
+    tr = fly_hold(configfile.read_raw(CONFIGS / "quanser_3dof_designed.toml"), changes, 20.0, 0)
     err = metrics.error_deg(tr)
     return float(np.max(err[tr.t_s >= tr.t_s[-1] - 2.0]))
 

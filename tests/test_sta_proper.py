@@ -9,17 +9,19 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
+from support import CONFIGS
 
 from qst_mav import config, configfile, quat
+from qst_mav.bench.discretizations import fly_hold
 from qst_mav.control import SuperTwistingController, sta
 from qst_mav.control.factory import controller_from_config
-from qst_mav.experiments import inprocess, metrics
+from qst_mav.control.gains import conditions_hold
+from qst_mav.experiments import metrics
 
 H = 0.004
 INF = math.inf
@@ -146,20 +148,25 @@ def _piecewise_linear(slopes: list[float], p0: float, seg: int) -> Callable[[int
 @given(
     lip=st.floats(0.5, 20.0),
     k1=st.sampled_from([2.0, 9.05, 50.0, 200.0]),
-    ratio=st.floats(1.3, 5.0),
+    ratio=st.floats(1.05, 3.0),
     frac=st.floats(-1.0, 1.0),
     u=st.lists(st.floats(-1.0, 1.0), min_size=8, max_size=8),
     seg=st.integers(1, 300),
 )
+@example(lip=13.0, k1=2.0, ratio=1.05, frac=-1.0, u=[-1.0, 0, 0, 1.0, 0, -1.0, 0, 0], seg=201)
 def test_slope_bounded_perturbation_keeps_s_within_2_l_h2(lip, k1, ratio, frac, u, seg):
-    """|p'| <= L (slopes drawn in [-L, L], changing every ``seg`` steps), k2 = ratio * L,
-    p(0) = frac * k2: after 10 s (the transient from s = 0.2, nu = 0 is over: with k1 = 2 it
-    takes up to about 5 s), |s| <= 2 L h^2 (the papers' worst case is L h^2)."""
-    k2 = ratio * lip
+    """|p'| <= L (slopes drawn in [-L, L], changing every ``seg`` steps), gains within eq
+    38-39 for L (k2 = ratio (3 L + 2 L^2 / k1^2), :func:`conditions_hold`), p(0) =
+    frac * k2: after 30 s, |s| <= 2 L h^2 (the papers' worst case is L h^2). The transient
+    from s = 0.2, nu = 0 is long for k1 = 2 against a large k2: up to 20 s in 300 random draws
+    (eq 43's bound is no help: 1e3-1e8 s); with k2 = 1.5 L, outside eq 38-39, it had not ended
+    after 30 s."""
+    k2 = ratio * (3.0 * lip + 2.0 * lip * lip / (k1 * k1))
+    assert conditions_hold(k1, k2, lip)
     slopes = [lip * x for x in u] * 10
     p_int = _piecewise_linear(slopes, frac * k2, seg)
-    s, _, _ = fly("proper", 0.2, p_int, 5000, (k1, k2, 0.0, 0.0))
-    assert np.abs(s[2500:]).max() <= 2.0 * lip * H * H
+    s, _, _ = fly("proper", 0.2, p_int, 12500, (k1, k2, 0.0, 0.0))
+    assert np.abs(s[7500:]).max() <= 2.0 * lip * H * H
 
 
 def test_slope_bound_is_not_met_by_todays_implicit_step():
@@ -295,19 +302,9 @@ def test_actuator_lag_in_the_estimate_keeps_the_step_quiet(k1):
 
 # ---- the rig model through the daemon's pipeline -------------------------------------------
 
-CONFIGS = Path(__file__).parent.parent / "configs"
-
 
 def _rig_run(name: str, changes: dict[str, object]) -> tuple[np.ndarray, dict]:
-    raw = configfile.read_raw(CONFIGS / name)
-    cfg = config.load_dict(configfile.edit(raw, {"disturbance.pulses": [], **changes}))
-    tr = inprocess.run(
-        cfg,
-        reference_spec="hold",
-        initial_q=cfg.experiment.initial_attitude,
-        duration_s=20.0,
-        seed=0,
-    ).trace
+    tr = fly_hold(configfile.read_raw(CONFIGS / name), changes, 20.0, 0)
     late = tr.t_s >= tr.t_s[-1] - 5.0
     e = []
     for q, qd in zip(tr.q[late], tr.q_d[late], strict=True):

@@ -29,7 +29,9 @@ from qst_mav.experiments import inprocess, metrics
 DISCS = ("explicit", "implicit", "proper")
 
 
-def _fly(raw: dict[str, Any], changes: dict[str, Any], seconds: float, seed: int) -> Any:
+def fly_hold(raw: dict[str, Any], changes: dict[str, Any], seconds: float, seed: int) -> Any:
+    """The trace of a raw rig config with ``changes``, pulses off, holding level from its
+    ``experiment.initial_attitude``, in process."""
     cfg = config.load_dict(configfile.edit(raw, {"disturbance.pulses": [], **changes}))
     return inprocess.run(
         cfg,
@@ -42,11 +44,11 @@ def _fly(raw: dict[str, Any], changes: dict[str, Any], seconds: float, seed: int
 
 def measure(raw: dict[str, Any], disc: str, changes: dict[str, Any], seed: int) -> dict[str, Any]:
     ch = {"controller.discretization": disc, **changes}
-    tr = _fly(raw, ch, 20.0, seed)
+    tr = fly_hold(raw, ch, 20.0, seed)
     m = metrics.compute(tr)
     steady = tr.t_s >= tr.t_s[-1] - 10.0
     late = tr.t_s >= tr.t_s[0] + 1.5
-    d = _fly(raw, {**ch, "disturbance.constant_nm": [0.1, 0.1, 0.1]}, 20.0, seed)
+    d = fly_hold(raw, {**ch, "disturbance.constant_nm": [0.1, 0.1, 0.1]}, 20.0, seed)
     dm = metrics.compute(d)
     return {
         "discretization": disc,
