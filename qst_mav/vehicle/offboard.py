@@ -85,6 +85,8 @@ class Offboard:
 
     def check(self, t: float, armed: bool) -> str | None:
         """Once per vehicle step: :data:`LOST` or :data:`DISARM` when one is due, else None."""
+        # VehicleCore.check_offboard repeats the two None cases below as its per-step fast
+        # path: change them together.
         if not armed:
             return None
         if not self.lost:

@@ -64,6 +64,6 @@ def ftp_nak(request: bytes | list[int], error: int = FTP_ERR_UNKNOWN_COMMAND) ->
     """The NAK payload answering the FTP request payload ``request``: the request's seq + 1,
     its session, opcode NAK, size 1, the request's opcode, and the error code as data."""
     req = bytes(request[:FTP_HEADER_LEN]).ljust(FTP_HEADER_LEN, b"\0")
-    seq = (req[0] | req[1] << 8) + 1 & 0xFFFF
+    seq = ((req[0] | (req[1] << 8)) + 1) & 0xFFFF
     head = [seq & 0xFF, seq >> 8, req[2], FTP_OP_NAK, 1, req[3], 0, 0, 0, 0, 0, 0]
     return head + [error] + [0] * (FTP_PAYLOAD_LEN - FTP_HEADER_LEN - 1)

@@ -27,11 +27,10 @@ class Stream:
 
 
 class StreamSchedule:
-    """Streams in their send order within one step (``order``), due every interval."""
+    """Streams in their send order within one step (the dict's order), due every interval."""
 
     def __init__(self, streams: dict[int, Stream], step_s: float, eps: float | None = None) -> None:
         self.streams = streams
-        self.order = tuple(streams)
         self._pairs = tuple(streams.items())  # due()'s loop, without a lookup per stream
         self.step_s = step_s
         self.eps = 0.5 * step_s if eps is None else eps
@@ -62,8 +61,7 @@ class StreamSchedule:
         return out
 
     def next_due(self, default: float) -> float:
-        due = [s.next_due for s in self.streams.values() if s.interval_s is not None]
-        return min(due) if due else default
+        return min(self.due_times(), default=default)
 
     def interval_us(self, mid: int) -> int:
         """GET_MESSAGE_INTERVAL's answer: 0 not available, -1 off, else the period."""
