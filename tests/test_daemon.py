@@ -588,6 +588,53 @@ def test_a_2_s_gap_resets_estimator_and_controller_after_the_coast_time():
     assert d.healthy and spy.estimator_resets == 1 and d.stale.events == 1
 
 
+def test_a_gap_the_daemon_slept_through_is_a_stale_event_seen_late(caplog):
+    """The daemon did not run during a 30 ms gap (no tick): the sample after it, stamped by
+    the kernel at its arrival, shows the gap. It counts as a stale event, says that no zero
+    went out, keeps the state (shorter than the coast time) and flies the sample at once."""
+    d, link, clock = _daemon()
+    t = _feed(d, clock, 100, 1.0, q=Q_NEAR)
+    spy = _Spy(d)
+    integral = d.pipeline.controller.integral
+    n_ctl = len(link.controls)
+    clock.advance(30 * MS)
+    with caplog.at_level("WARNING", logger="qst_mav.daemon"):
+        d.process([(clock(), AttitudeSample(round(t + 0.03, 6), Q_NEAR))])
+    assert d.stale.events == 1 and not d.stale.stale
+    assert "seen only when a sample came" in caplog.text and "34.0 ms" in caplog.text
+    assert len(link.controls) == n_ctl + 1 and any(abs(c) > 0.0 for c in link.controls[-1][1])
+    assert spy.estimator_resets == 0 and spy.controller_resets == 0
+    assert not d.failsafe.coasting and d.pipeline.controller.integral != (0.0, 0.0, 0.0)
+    assert all(tau != (0.0, 0.0, 0.0) for tau, _ in spy.told)  # no zero was sent: none told
+    d.tick(clock())
+    assert len(link.controls) == n_ctl + 1  # and none is sent after the fact
+    _feed(d, clock, 5, round(t + 0.034, 6), q=Q_NEAR)
+    assert d.healthy and d.stale.events == 1 and spy.estimator_resets == 0
+    assert d.pipeline.controller.integral != integral  # the law went on from its state
+
+
+def test_a_slept_through_gap_longer_than_the_coast_time_resets():
+    d, _link, clock = _daemon()
+    t = _feed(d, clock, 100, 1.0, q=Q_NEAR)
+    spy = _Spy(d)
+    clock.advance(700 * MS)
+    d.process([(clock(), AttitudeSample(round(t + 0.7, 6), Q_NEAR))])
+    assert d.stale.events == 1 and not d.stale.stale
+    assert spy.estimator_resets == 1 and spy.controller_resets >= 1
+
+
+def test_an_invalid_sample_after_a_slept_through_gap_leaves_it_stale_with_zero_due():
+    d, link, clock = _daemon()
+    t = _feed(d, clock, 100, 1.0, q=Q_NEAR)
+    clock.advance(100 * MS)
+    d.process([(clock(), AttitudeSample(round(t + 0.1, 6), (math.nan, 0.0, 0.0, 1.0)))])
+    assert d.stale.events == 1 and d.stale.stale and not d.healthy
+    assert link.controls[-1][1] == (0.0, 0.0, 0.0)  # the rejected sample answered with zero
+    n_ctl = len(link.controls)
+    d.tick(clock())
+    assert len(link.controls) == n_ctl + 1 and link.controls[-1][1] == (0.0, 0.0, 0.0)
+
+
 def test_coast_zero_resets_at_the_stale_timeout():
     from dataclasses import replace
 

@@ -160,15 +160,21 @@ def test_realtime_smoke(tmp_path):
 def test_stale_telemetry_zero_torque_no_heartbeat_resume(tmp_path):
     hold = {"t0": 0.0}
 
+    def up(msgs: list[Any], data: bytes, t: int) -> bytes | None:
+        # 0.5 s after the first torque the loop sent (not after the first sample: a handshake
+        # slowed by a loaded machine would hide the gap in its backlog), nothing for 0.4 s
+        if not hold["t0"] and any(
+            m.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and any(m.controls[:3]) for m in msgs
+        ):
+            hold["t0"] = t + 0.5e9
+        return data
+
     def down(msgs: list[Any], data: bytes, t: int) -> bytes | None:
-        # after 1 s of attitude traffic, nothing for 0.4 s
-        if not hold["t0"] and any(m.get_type() == "ATTITUDE_QUATERNION" for m in msgs):
-            hold["t0"] = t + 1e9
         return None if hold["t0"] and hold["t0"] <= t < hold["t0"] + 0.4e9 else data
 
     with (
         _sitl("--initial-attitude", PAPER_Q0) as sitl,
-        UdpRelay(sitl.address, down_hook=down) as relay,
+        UdpRelay(sitl.address, down_hook=down, up_hook=up) as relay,
     ):
         s = _daemon(BASE, f"udpout:127.0.0.1:{relay.port}", 2.5, tmp_path, arm=True)
         cmds = relay.messages("up", "SET_ACTUATOR_CONTROL_TARGET")

@@ -17,7 +17,9 @@ Failsafes (each has a test):
   and controller reset, and control resumes from a fresh state; a stream that returns on
   another time base (a restarted or jumped vehicle clock) ends the coasting at once. While the
   silence lasts a warning every 2 s says for how long; after ``--give-up`` seconds (10) the
-  daemon gives up on the vehicle and exits 3 (:mod:`.lifetime`).
+  daemon gives up on the vehicle and exits 3 (:mod:`.lifetime`). A gap the daemon did not
+  run through (a starved process) is seen from the kernel's stamp on the next sample: counted
+  as a stale event, logged, reset past the coast time; no zero can be sent after the fact.
 * invalid samples (NaN, a quaternion norm off by more than ``failsafe.quaternion_norm_tolerance``,
   time going backwards or repeating, estimator outliers): rejected and counted; the vehicle is
   told the last command again (finite by construction, zero after a failsafe) stamped with the

@@ -173,10 +173,14 @@ class Daemon:
             if type(events[i][1]) is AttitudeSample:
                 last_att = i
                 break
+        stale = self.stale
         for i, (rx_ns, ev) in enumerate(events):
             cls = type(ev)
             if cls is AttitudeSample:
                 assert isinstance(ev, AttitudeSample)
+                last_ns = stale.last_valid_ns
+                if last_ns is not None and rx_ns - last_ns > stale.timeout_ns and not stale.stale:
+                    self.failsafe.gap_seen_late(rx_ns)
                 if i == last_att:
                     self.on_attitude(rx_ns, ev)
                 else:

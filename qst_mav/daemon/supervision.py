@@ -114,6 +114,33 @@ class StaleFailsafe:
             return None
         return (now_ns - since) / NS
 
+    def gap_seen_late(self, rx_ns: int) -> None:
+        """A sample arrived (``rx_ns``, the kernel's stamp) past the stale deadline, but the
+        daemon had not run in between (a starved process, a handshake still waiting for an
+        ACK): the gap is counted as a stale event all the same. No zero went out, so the
+        vehicle held the last command and the estimator is not told otherwise; a gap longer
+        than the coast time resets estimator and controller, as a silence seen in time
+        would have. A valid sample then ends the stale period at once; an invalid one leaves
+        it stale, with a zero due at the next tick."""
+        m = self.monitor
+        last = m.last_valid_ns
+        if last is None or not m.check(rx_ns):
+            return
+        gap_ms = (rx_ns - last) / 1e6
+        self.next_zero_ns = rx_ns
+        log.warning(
+            "stale telemetry: no valid attitude for %.1f ms, seen only when a sample came "
+            "(the daemon did not run in between): no zero torque was sent",
+            gap_ms,
+        )
+        if rx_ns - last > self.coast_ns:
+            self._end_coast(
+                f"no valid attitude for {gap_ms:.1f} ms, longer than "
+                f"failsafe.stale_coast_s = {self.coast_ns / NS:g} s"
+            )
+        else:
+            self.coasting = True
+
     def on_valid(self, rx_ns: int, t_s: float) -> None:
         since = self.monitor.last_valid_ns
         if self.monitor.on_valid(rx_ns):
