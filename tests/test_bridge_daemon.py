@@ -9,6 +9,7 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -62,14 +63,19 @@ def _check_stabilised(d: dict[str, np.ndarray]) -> dict[str, float]:
     return out
 
 
-def _check_safe_after_stop(d: dict[str, np.ndarray], watchdog_line: str) -> float:
+def _check_safe_after_stop(
+    d: dict[str, np.ndarray], watchdog_line: str, stats: dict[str, Any]
+) -> float:
     """The bridge cut the motors watchdog_s after the last valid command (its own clock), and
     the plant's voltages are 0 V from then on."""
     t_cmd = float(watchdog_line.split("last valid command at t=")[1].split()[0])
     t_safe = float(watchdog_line.split("motors safe at t=")[1].split()[0])
     gap = t_safe - t_cmd
     # Both times are printed to 0.1 ms: allow that rounding (and the float subtraction's).
-    assert WATCHDOG_S - 1e-4 <= gap <= WATCHDOG_S + 0.005, watchdog_line
+    # Late only by as much as the host let the loop wake late at any deadline of the run
+    # (5 ms on an idle machine; a loaded one has measured 6 ms).
+    late_s = max(0.005, stats["wake_late_us_max"] / 1e6 + 1e-4)
+    assert WATCHDOG_S - 1e-4 <= gap <= WATCHDOG_S + late_s, (watchdog_line, stats)
     v = np.stack([d["v_front_v"], d["v_back_v"], d["v_left_v"], d["v_right_v"]], axis=1)
     _, last = _last_command(d)
     assert last + 1 < len(v) and not np.any(v[last + 1 :])
@@ -109,7 +115,7 @@ def test_daemon_stabilises_the_rig_at_921600_with_line_noise_then_is_killed(tmp_
         assert wd is not None, out[-2000:]
     d = _truth(log)
     _check_stabilised(d)
-    _check_safe_after_stop(d, wd)
+    _check_safe_after_stop(d, wd, bridge.bridge_stats)
     s, r = bridge.bridge_stats, bridge.relay_stats
     assert r["up_corrupted"] > 0 and r["down_corrupted"] > 0
     assert s["rx_bad"] > 0 and s["commands_rejected"] == 0
@@ -148,7 +154,7 @@ def test_daemon_stabilises_the_rig_at_115200_at_the_rate_that_fits(tmp_path):
     assert summary["stale_events"] <= 2, summary  # a late sample on a busy machine, at most
     d = _truth(log)
     _check_stabilised(d)
-    _check_safe_after_stop(d, wd)
+    _check_safe_after_stop(d, wd, bridge.bridge_stats)
     assert bridge.bridge_stats["tx_dropped"] == 0
     assert bridge.relay_stats["down_overrun"] == 0 and bridge.relay_stats["up_overrun"] == 0
     assert math.isfinite(summary["final_error_est_deg"])

@@ -140,10 +140,14 @@ def _serve(
     signal (``stop``)."""
     vehicle.start(clock())
     fd = link.fd
+    stats = vehicle.stats
+    deadline = math.inf
     while not stop:
         now = clock()
         if end is not None and now >= end:
             return
+        if now > deadline:
+            stats.wake_late_us_max = max(stats.wake_late_us_max, int((now - deadline) * 1e6))
         deadline = vehicle.step(now)
         link.flush()
         timeout = max(0.0, deadline - clock())

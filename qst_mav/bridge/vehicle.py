@@ -85,6 +85,9 @@ class BridgeStats:
     tx_frames: int = 0
     tx_dropped: int = 0
     rx_unknown: int = 0
+    # How late the loop ran past the time it last asked to wake at (the host's scheduling,
+    # not the bridge's logic): every deadline, the watchdog's among them, is kept this late.
+    wake_late_us_max: int = 0
 
     @property
     def commands_foreign(self) -> int:
