@@ -46,7 +46,35 @@ def test_designed_config_settles_in_the_time_asked_for_in_the_closed_loop(
 def test_slower_targets_get_smaller_gains() -> None:
     fast, slow = _designed(0.95).controller, _designed(2.5).controller
     assert slow.lambda_[0] < fast.lambda_[0]
-    assert slow.k3[0] < fast.k3[0] and slow.k1[0] < fast.k1[0]
+    assert slow.k3[0] < fast.k3[0]
+    for c in (fast, slow):  # k1 within the noise cap (the delay may take it lower)
+        cap = 2.0 * c.lambda_[0] * math.sqrt(design.RATE_NOISE_RAD_S)
+        assert all(0.0 < k <= cap * (1 + 1e-3) for k in c.k1)  # (rendered to 4 digits)
+
+
+def test_k1_gives_the_loop_at_the_noise_floor_its_largest_margin() -> None:
+    """k1's describing-function gain at the rate noise, added to k3, maximizes the phase
+    margin with the design delay; without a delay the cap (2 lambda sigma^(1/2)) stays."""
+    lag, rig = RIG.actuators.time_constant_s, RIG.plant.inertia_kg_m2
+    lim, q0 = RIG.torque_limits_nm(), RIG.experiment.initial_attitude
+    d = design.design(rig, lim, q0, 0.86, 0.0, period_s=0.004, lag_s=lag)
+    delay = design.LINK_DELAY_S + 0.002
+    per_k1 = design.DF_SQRT / math.sqrt(design.RATE_NOISE_RAD_S)
+    cap = 2.0 * d.lambda_[0] * math.sqrt(design.RATE_NOISE_RAD_S)
+
+    def margin(i: int, k1: float) -> float:
+        return design.phase_margin_deg(d.lambda_[i], d.k3[i] + per_k1 * k1, d.k4[i], lag, delay)
+
+    for i in range(3):
+        k1 = d.k1[i]
+        assert 0.0 < k1 < 0.5 * cap  # the rig's 30 ms takes most of the cap away
+        best = margin(i, k1)
+        assert all(margin(i, k1 * f) <= best + 1e-6 for f in (0.5, 0.9, 0.99, 1.01, 1.1, 2.0))
+        # the cap's gain at the noise floor leaves (almost) no margin: what the rule avoids
+        assert margin(i, cap) < best - 5.0
+    assert abs(design.DF_SQRT - 1.1128) < 1e-4
+    quick = design.design(rig, lim, q0, 0.86, 0.0, period_s=0.004, lag_s=lag, link_delay_s=0.0)
+    assert quick.k1 == pytest.approx((cap, cap, cap))
 
 
 @pytest.mark.parametrize("bound", [0.0, 1.0, 5.0, 40.0])

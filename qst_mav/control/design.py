@@ -45,12 +45,23 @@ angles (theta'' = u, e_q = theta / 2, the eq 23 feed-forward's -lambda/2 omega i
 +21 deg, 0.20 deg. The nonlinear terms and the perturbation estimate are not in L; the
 closed-loop runs are the check.)
 
-**k1: against the noise.** The rate estimate's noise (``RATE_NOISE_RAD_S`` = 0.009 rad/s RMS,
-measured: docs/EXPERIMENTS.md) is the floor of |s| at rest; the k1 |s|^(1/2) term's local
-gain there is k1 / (2 sigma^(1/2)). k1 = 2 lambda sigma^(1/2) makes it equal to lambda (to
-k3 on roll and pitch): the finite-time term adds no more noise than the linear one. (Scaling
-k1 with k3 on yaw too, 0.85 instead of 1.69, was measured worse: constant 0.1 N m 0.070
-against 0.041 deg, stabilisation torque variation 75 against 68 N m.)
+**k1: against the noise, then for the delay margin.** The rate estimate's noise
+(``RATE_NOISE_RAD_S`` = 0.009 rad/s RMS, measured: docs/EXPERIMENTS.md) is the floor of |s| at
+rest; the k1 |s|^(1/2) term's local gain there is k1 / (2 sigma^(1/2)). k1 = 2 lambda
+sigma^(1/2) makes it equal to lambda (to k3 on roll and pitch): the finite-time term adds no
+more noise than the linear one. That is the cap. At rest the term is not small next to k3: its
+describing function at an amplitude A of s is ``N(A) = c k1 / A^(1/2)``, with
+``c = (4 / pi) int_0^(pi/2) sin^(3/2) = 1.113`` (``DF_SQRT``), a gain on s beside k3. So L(p)
+at rest has k3 + N(sigma) where the design of k4 had k3, and with the cap on the rig (lambda
+9.9, k1 1.88, N 22 against k3 9.9) the phase margin with 30 ms of round trip is -0.6 deg: the
+15 ms delay scenario holds a small limit cycle (0.13 deg). k1 is therefore the one that
+gives L(p) with k3 + N(sigma) its *largest* phase margin (a little of N adds lead through the
+(lambda/2 + k3) p term, more adds crossover frequency the delay eats), when that is below the
+cap: on the rig 0.52 (roll, pitch) and 0.68 (yaw), margin 15 and 24 deg. A slow design
+(lambda 3.3 for 2.5 s) or a short delay keeps the cap: the rule only takes gain away where
+the delay cannot carry it. (Measured before the rule, 2 seeds over every scenario,
+k1 = 0.47 on all axes: 15 ms delay 0.127 -> 0.044 deg, tracking and free-body torque
+variation 192 -> 103 and 144 -> 77 N m, pulses 1.79 -> 2.00 deg: docs/STA_NOISE.md, "k1".)
 
 **k2: eq 38-39 for L**, in the exact form of :mod:`qst_mav.control.gains`, with a margin:
 ``k2 = K2_MARGIN (3 L + 2 L^2 / k1^2)``.
@@ -78,6 +89,8 @@ from qst_mav.errors import QstMavError
 from qst_mav.types import Vec3
 
 RATE_NOISE_RAD_S = 0.009  # rate estimate RMS on the rig's encoders (docs/EXPERIMENTS.md)
+# describing function of |s|^(1/2) sgn(s): (4 / pi) int_0^(pi/2) sin^(3/2) t dt
+DF_SQRT = 4.0 / math.pi * (math.sqrt(math.pi) / 2.0) * math.gamma(1.25) / math.gamma(1.75)
 BETA = 0.9  # fraction of the authority the surface may ask for right after reaching
 ZETA_MIN = 0.25  # the s-loop's least damping: k4 <= (k3 / (2 ZETA_MIN))^2
 PM_MIN_DEG = 10.0  # phase margin of the linear loop kept with the design delay (15: pulses 2.1 deg)
@@ -189,6 +202,31 @@ def largest_k4(lam: float, k3: float, lag_s: float, delay_s: float) -> float:
     return lo
 
 
+def k1_for_margin(
+    lam: float, k3: float, k4: float, lag_s: float, delay_s: float, top: float
+) -> float:
+    """The k1 in [0, top] whose describing-function gain at the noise floor,
+    ``DF_SQRT k1 / RATE_NOISE_RAD_S^(1/2)``, added to k3 gives L(p) its largest phase margin
+    (module docstring); ``top`` when the margin still grows there. A grid, then a golden
+    section on the grid's best cell (the margin is unimodal in k1 here)."""
+    per_k1 = DF_SQRT / math.sqrt(RATE_NOISE_RAD_S)
+
+    def margin(k1: float) -> float:
+        return phase_margin_deg(lam, k3 + per_k1 * k1, k4, lag_s, delay_s)
+
+    n = 40
+    grid = [top * i / n for i in range(n + 1)]
+    best = max(range(n + 1), key=lambda i: margin(grid[i]))
+    if best == n:
+        return top
+    lo, hi = grid[max(best - 1, 0)], grid[best + 1]
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(40):
+        a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+        lo, hi = (lo, b) if margin(a) >= margin(b) else (a, hi)
+    return 0.5 * (lo + hi)
+
+
 def axis_errors(q0: Sequence[float]) -> tuple[Vec3, float]:
     """Per-axis initial errors 2 asin |vec(q0)_i| (level goal, shortest path) and the total
     error angle, rad."""
@@ -245,7 +283,8 @@ def _gains(
     j_min = min(inertia)
     k3 = [lam * j_min / j for j in inertia]
     k4 = [largest_k4(lam, k, lag_s, delay_s) for k in k3]
-    k1 = [2.0 * lam * math.sqrt(RATE_NOISE_RAD_S)] * 3
+    cap = 2.0 * lam * math.sqrt(RATE_NOISE_RAD_S)
+    k1 = [k1_for_margin(lam, a, b, lag_s, delay_s, cap) for a, b in zip(k3, k4, strict=True)]
     k2 = [max(K2_MARGIN * (3.0 * bound + 2.0 * bound * bound / (k * k)), 1e-3) for k in k1]
     return _Gains(lam, _v(k1), _v(k2), _v(k3), _v(k4))
 
