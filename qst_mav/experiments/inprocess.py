@@ -25,7 +25,7 @@ from qst_mav.config import Config
 from qst_mav.control.factory import reference_from_config
 from qst_mav.experiments import wire
 from qst_mav.experiments.netem import Link, LinkModel
-from qst_mav.experiments.trace import Trace
+from qst_mav.experiments.trace import Trace, has_voltages, saturated_axes
 from qst_mav.pipeline import GATE_REASONS, ControlPipeline, CycleResult
 from qst_mav.quat import Quat, Vec3
 from qst_mav.samples import AttitudeSample, GyroSample
@@ -114,7 +114,7 @@ class _Recorder:
             i += width
         mask = cols.pop("sat_mask").astype(np.int64)
         trace = Trace(
-            saturated=np.stack([(mask & b) != 0 for b in (1, 2, 4)], axis=1),
+            saturated=saturated_axes(mask),
             **{k: v for k, v in cols.items() if k != "voltages_v"},
             voltages_v=cols["voltages_v"] if has_volts else None,
         )
@@ -287,7 +287,7 @@ def run(
         step()
     if progress is not None:
         progress(plant.t_s)
-    return rec.result(vcfg.actuators.kind in ("quanser", "rotor"))
+    return rec.result(has_voltages(vcfg.actuators.kind))
 
 
 def run_request(req: RunRequest, progress: Progress) -> RunResult:

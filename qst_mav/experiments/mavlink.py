@@ -25,7 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from qst_mav.experiments.inprocess import RunResult
-from qst_mav.experiments.trace import Trace
+from qst_mav.experiments.trace import Trace, has_voltages, saturated_axes
 from qst_mav.types import FloatArray
 
 if TYPE_CHECKING:
@@ -167,7 +167,7 @@ def join_logs(
     rows = _TruthRows(th, td, truth_csv, tk, k, step, init)
     truth = rows.at_cycles
     sat_mask = _cols(ch, cd, ("sat_mask",), cycles_csv)[:, 0].astype(np.int64)
-    has_volts = cfg.actuators.kind in ("quanser", "rotor")
+    has_volts = has_voltages(cfg.actuators.kind)
     return Trace(
         t_s=t,
         q=truth(("q_w", "q_x", "q_y", "q_z"), "q"),
@@ -178,7 +178,7 @@ def join_logs(
         ),
         tau_nm=_cols(ch, cd, ("tau_x_nm", "tau_y_nm", "tau_z_nm"), cycles_csv),
         s=_cols(ch, cd, ("s_x", "s_y", "s_z"), cycles_csv),
-        saturated=np.stack([(sat_mask & b) != 0 for b in (1, 2, 4)], axis=1),
+        saturated=saturated_axes(sat_mask),
         tau_applied_nm=truth(("tau_x_nm", "tau_y_nm", "tau_z_nm"), "tau"),
         voltages_v=(
             truth(("v_front_v", "v_back_v", "v_left_v", "v_right_v"), "v") if has_volts else None

@@ -42,6 +42,16 @@ _GROUPS: dict[str, tuple[str, ...]] = {
 _OPTIONAL = ("tau_applied_nm", "voltages_v", "d_nm")
 
 
+def saturated_axes(mask: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+    """(n, 3) per-axis saturation from the pipeline's bit mask (bit 0 roll, 1 pitch, 2 yaw)."""
+    return np.stack([(mask & b) != 0 for b in (1, 2, 4)], axis=1)
+
+
+def has_voltages(actuators_kind: str) -> bool:
+    """Whether a plant of this actuator kind reports motor voltages (the ideal one has none)."""
+    return actuators_kind in ("quanser", "rotor")
+
+
 class TraceError(QstMavError, ValueError):
     """A trace that cannot be used (wrong shapes, a missing column)."""
 
