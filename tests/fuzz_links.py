@@ -196,8 +196,14 @@ class _DaemonRig:
         from qst_mav.signing import Signing
 
         cfg = config.load(RIG)
+        # One fake clock for the daemon and its link: receive and send stamps on one time base
+        # (with the link on the real clock, the latency was negative on a host up < 1000 s).
         self.t_ns = 10**12
-        self.link = PymavlinkLink("udpin:127.0.0.1:0", signing_key=Signing(KEY) if signed else None)
+        self.link = PymavlinkLink(
+            "udpin:127.0.0.1:0",
+            signing_key=Signing(KEY) if signed else None,
+            clock_ns=lambda: self.t_ns,
+        )
         self.link.target_system, self.link.target_component = 1, 1
         pipe = ControlPipeline.from_config(cfg, reference_from_config("hold", cfg))
         self.daemon = Daemon(

@@ -414,12 +414,18 @@ def test_stale_timeout_adapts_to_the_rate_the_vehicle_delivers():
     assert fixed.timeout_ns == 16 * MS
 
 
-@given(st.lists(st.integers(0, 200_000), min_size=1, max_size=300), st.sampled_from([50.0, 99.0]))
+@given(
+    st.lists(st.integers(-(10**12), 200_000), min_size=1, max_size=300),
+    st.sampled_from([50.0, 99.0]),
+)
 def test_latency_histogram_percentiles_match_numpy(values, p):
+    # Negative latencies (receive and send stamped by clocks that disagree: a fuzz run's fake
+    # clock against the link's monotonic one on a host up less than its 1000 s crashed here)
+    # count as 0.
     h = LatencyHistogram(max_us=100_000)
     for v in values:
         h.add(v)
-    want = float(np.percentile(np.minimum(values, 100_000), p, method="inverted_cdf"))
+    want = float(np.percentile(np.clip(values, 0, 100_000), p, method="inverted_cdf"))
     assert h.percentile(p) == want
 
 

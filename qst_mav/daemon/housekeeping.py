@@ -49,7 +49,8 @@ at the end when that outlasted the coast time, else null."""
 
 class LatencyHistogram:
     """Latencies in 1 us bins up to ``max_us`` (one overflow bin): exact percentiles at 1 us,
-    constant memory however long the daemon runs."""
+    constant memory however long the daemon runs. A negative latency (the receive stamp and
+    the send stamp from clocks that disagree) counts in bin 0, never as an index error."""
 
     def __init__(self, max_us: int = 100_000) -> None:
         self.bins = array("Q", bytes(8 * (max_us + 1)))
@@ -57,7 +58,7 @@ class LatencyHistogram:
         self.count = 0
 
     def add(self, us: int) -> None:
-        self.bins[us if us < self.max_us else self.max_us] += 1
+        self.bins[(us if us < self.max_us else self.max_us) if us > 0 else 0] += 1
         self.count += 1
 
     def percentile(self, p: float) -> float | None:
