@@ -246,3 +246,32 @@ def test_levant_differentiator_is_exact_without_noise() -> None:
         errs.append(rms(out[settle] - tr.omega[settle]))
         assert errs[-1] < 0.1 * rms(tr.omega[settle])
     assert errs[1] < 0.35 * errs[0]
+
+
+@pytest.mark.parametrize("counts", [1.25, 1.4])
+def test_a_count_flip_at_rest_is_not_a_manoeuvre(counts: float) -> None:
+    """On the rig at rest the filter's angle std falls to a fifth of a count, so two axes
+    flipping a count at once (1.25 counts from the estimate) lie just outside the 5-sigma
+    gate; the manoeuvre retry took them at gain ~1 (a rate jump of ~0.2 rad/s, a torque
+    kick). Within 1.5 counts they are fused with the filter's own gain, no widening; two
+    counts still widen."""
+    cfg = config.load(CONFIGS / "quanser_3dof_designed.toml")
+    step = 2.0 * math.pi / cfg.sensors.encoder_counts_per_rev
+
+    def at_rest_then(k: float) -> tuple[RateEstimate, RateEstimator, float]:
+        est = estimator_from_config(cfg)
+        t = 0.0
+        for i in range(1250):
+            t = i * DT
+            est.update(AttitudeSample(t, quat.IDENTITY), t)
+            est.command_torque((0.0, 0.0, 0.0), t)
+        p_rate = float(est.covariance()[3, 3])
+        t += DT
+        e = est.update(AttitudeSample(t, quat.from_rotvec((k * step, k * step, 0.0))), t)
+        return e, est, float(est.covariance()[3, 3]) / p_rate
+
+    e, est, grown = at_rest_then(counts)
+    assert est.last_mahalanobis > cfg.estimator.gate_sigma  # outside the gate ...
+    assert grown == pytest.approx(1.0, rel=1e-6)  # ... and not widened
+    assert max(abs(w) for w in e.omega_rad_s) < 0.03
+    assert at_rest_then(2.0)[2] > 10.0  # two counts: a manoeuvre (or a glitch) as before

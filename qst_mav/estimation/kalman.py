@@ -50,7 +50,15 @@ against the state at the filter's time with the constant-acceleration model's ``
 instead of being dropped. Every update is gated on the Mahalanobis distance (``gate_sigma``);
 a sample outside the gate widens the covariance (``MANEUVER_BOOST``) and gets one retry, so a
 manoeuvre sharper than the model gets in on the retry and a glitch stays out (counted in
-``rejected_outlier``).
+``rejected_outlier``). An attitude innovation within 1.5 resolution steps on every axis
+(``RESOLUTION_STEPS``; the step q = sqrt(12) attitude_noise_rad is the count whose uniform
+quantization error has the configured variance: q / 2 for the sample's rounding, q for where
+the filter sits inside a cell it cannot resolve) is never a manoeuvre: it is fused with the
+filter's own gain, no widening. At rest the filter's angle std is 0.2 q (the quantized samples
+look like averaging), so two axes flipping a count at once (1.25 q each) came to d = 5.0-5.2
+against the gate's 5: the widened retry then took the count at gain ~1 into the rate
+estimate, a torque kick of 0.15-0.3 N m at rest, about once per 20 s run, in every law
+(measured on the rig).
 
 Cost: the update is :func:`gated_update`, the same numbers as filterpy's
 ``KalmanFilter.update`` to rounding (tested) without its copies; the attitude sample at the
@@ -119,6 +127,12 @@ WARMUP_SAMPLES = 5
 # interval's process noise before one retry (a manoeuvre detector of the simplest kind,
 # adjustable process noise: Bar-Shalom, Li, Kirubarajan, sec. 11.2).
 MANEUVER_BOOST = 1000.0
+
+# An attitude innovation no larger than this many standard deviations of the attitude noise
+# on every axis is explained by the sensor's resolution (uniform quantization: a step q =
+# sqrt(12) sigma): half a step for the sample's own rounding, one step for where the filter
+# sits inside a cell it cannot resolve at rest. Fused without the gate (module docstring).
+RESOLUTION_STEPS = 1.5 * math.sqrt(12.0)
 
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
 _AO = "attitude-only"
@@ -457,24 +471,35 @@ class RateEstimator:
         self._a = (a[0] + d6, a[1] + d7, a[2] + d8)
         self._bias = (b[0] + d9, b[1] + d10, b[2] + d11)
 
-    def _correct_attitude(self, q_m: Quat, tau: float) -> bool:
-        """One gated attitude update; at the filter's time (tau 0) by slices of P."""
-        gate = self.settings.gate_sigma
+    def _attitude_z(self, q_m: Quat, tau: float) -> Vec3:
+        """The attitude innovation against the nominal at the measurement's time (tau old)."""
         if tau <= 0.0:
-            z = attitude_innovation(self._q, q_m)
+            return attitude_innovation(self._q, q_m)
+        w, a = self._w, self._accel_total()
+        h = 0.5 * tau * tau
+        back = (-w[0] * tau + a[0] * h, -w[1] * tau + a[1] * h, -w[2] * tau + a[2] * h)
+        return attitude_innovation(quat.mul(self._q, quat.from_rotvec(back)), q_m)
+
+    def _correct_attitude(self, q_m: Quat, tau: float, gate: float | None = None) -> bool:
+        """One gated attitude update; at the filter's time (tau 0) by slices of P."""
+        if gate is None:
+            gate = self.settings.gate_sigma
+        z = self._attitude_z(q_m, tau)
+        if tau <= 0.0:
             dx = self._cov.update_attitude(z, self._r_att, gate)
         else:
             # The measurement is tau older than the filter: compare with the nominal then.
-            w, a = self._w, self._accel_total()
-            h = 0.5 * tau * tau
-            back = (-w[0] * tau + a[0] * h, -w[1] * tau + a[1] * h, -w[2] * tau + a[2] * h)
-            q_ref = quat.mul(self._q, quat.from_rotvec(back))
-            z = attitude_innovation(q_ref, q_m)
             dx = self._cov.update(z, _h_attitude(tau), self._R_att, gate)
         if dx is None:
             return False
         self._fold(dx)
         return True
+
+    def _within_resolution(self, q_m: Quat, tau: float) -> bool:
+        """Every axis of the attitude innovation within ``RESOLUTION_STEPS`` noise std."""
+        step = RESOLUTION_STEPS * math.sqrt(self._r_att)
+        z = self._attitude_z(q_m, tau)
+        return abs(z[0]) <= step and abs(z[1]) <= step and abs(z[2]) <= step
 
     def _correct_gyro(self, g: Vec3, tau: float) -> bool:
         """One gated gyro update of a sample tau older than the filter."""
@@ -570,6 +595,9 @@ class RateEstimator:
             return
         tau = self._advance(t)
         accepted = self._correct_attitude(q_m, tau)
+        if not accepted and self._within_resolution(q_m, tau):
+            # A count flip the filter's small P makes look large: not a manoeuvre.
+            accepted = self._correct_attitude(q_m, tau, math.inf)
         if not accepted:
             # Outside the gate: a glitch, or a manoeuvre sharper than the jerk model expects.
             # Widen the rate and acceleration uncertainty and try once more: a manoeuvre then
