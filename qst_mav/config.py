@@ -327,6 +327,19 @@ class ControllerConfig:
         hi=10.0,
         doc="time constant of the low-pass on the perturbation estimate (eq P3f); proper only",
     )
+    surface: str = opt(
+        "linear",
+        choices=("linear", "limited"),
+        doc="linear s = e_w + lambda e_q (eq 17) or limited: slope lambda near 0, the braking "
+        "curve of surface_accel_fraction of the authority far away (multiplicative only)",
+    )
+    surface_accel_fraction: float = opt(
+        0.5,
+        lo=0.0,
+        lo_open=True,
+        hi=1.0,
+        doc="limited surface: the deceleration it asks for, as a fraction of tau_max / J",
+    )
     torque_limit_nm: V3 | None = opt(
         None,
         unit="N m",
@@ -793,6 +806,10 @@ def _post_checks(cfg: Config, path: str) -> Config:
         raise _fail(path, "controller.k3", 'k3 and k4 need discretization = "proper"')
     if c.discretization != "proper" and c.perturbation_filter_s > 0.0:
         raise _fail(path, "controller.perturbation_filter_s", 'it needs discretization = "proper"')
+    if c.surface == "limited" and c.error != "multiplicative":
+        raise _fail(
+            path, "controller.surface", 'surface = "limited" needs error = "multiplicative"'
+        )
     a = cfg.actuators
     if a.kind == "quanser" and a.bias_voltage_v >= a.voltage_limit_v:
         raise _fail(

@@ -26,6 +26,15 @@ target is beyond the authority from that start and :class:`DesignError` says whi
 how long. For a start farther than the designed one the same surface asks for more than the
 authority; the conditioned step then saturates without windup, and settles later.
 
+**lambda on the limited surface** (``--surface-accel-fraction B``, ``controller.surface =
+"limited"``, :mod:`qst_mav.control.supertwisting` "Surface"): far from the goal the surface is
+the braking curve of D = B a, so it never asks for more than D and lambda_auth does not apply.
+In theta = 2 e_q the loop accelerates from rest at a until the curve ``omega^2 = 2 D (theta -
+theta_lin / 2)``, ``t_r = (D (2 theta0 - theta_lin) / (a (a + D)))^(1/2)``, brakes along it at
+D down to ``theta_lin = 4 D / lambda^2`` and then decays as exp(-lambda t / 2)
+(:func:`settling_limited`); the smallest lambda that meets S is taken as before, and a target
+even lambda = LAMBDA_MAX misses is refused. The other rules are the same.
+
 **k3, k4: the linear terms** (generalized super-twisting, Moreno and Osorio 2012) carry the
 loop near s = 0, where they act as a PI on s: ``s' = -k3 s - k4 int s``. k3 = lambda (the
 s-loop decays at least as fast as the error on the surface), scaled on an axis with a larger
@@ -82,7 +91,7 @@ from __future__ import annotations
 
 import cmath
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from qst_mav.errors import QstMavError
@@ -134,6 +143,22 @@ def settling(lam: float, a: float, theta0: float, eps: float) -> float:
     return t_r + (2.0 / lam) * math.log(theta_r / eps)
 
 
+def settling_limited(lam: float, a: float, d: float, theta0: float, eps: float) -> float:
+    """T(lambda) on the limited surface (:mod:`qst_mav.control.supertwisting`, "Surface"):
+    in theta = 2 e_q, slope lambda / 2 up to theta_lin = 4 D / lambda^2, beyond it the braking
+    curve omega^2 = 2 D (theta - theta_lin / 2). From rest at the authority a until the curve,
+    along it at D down to theta_lin, then exp(-lambda t / 2); :func:`settling` when the loop
+    reaches the surface inside the linear part."""
+    th_lin = 4.0 * d / (lam * lam)
+    if reaching(lam, a, theta0)[1] <= th_lin:
+        return settling(lam, a, theta0, eps)
+    t_r = math.sqrt(d * (2.0 * theta0 - th_lin) / (a * (a + d)))
+    w_r = a * t_r
+    if eps >= th_lin:  # inside the band while still on the curve
+        return t_r + (w_r - math.sqrt(2.0 * d * (eps - 0.5 * th_lin))) / d
+    return t_r + (w_r - 0.5 * lam * th_lin) / d + (2.0 / lam) * math.log(th_lin / eps)
+
+
 def lambda_auth(a: float, theta0: float) -> float:
     """Largest lambda with lambda^2 theta_r / 4 <= BETA a (bisection; the demand grows with
     lambda)."""
@@ -149,12 +174,12 @@ def lambda_auth(a: float, theta0: float) -> float:
     return lo
 
 
-def _smallest_lambda(s_target: float, a: float, theta0: float, eps: float, top: float) -> float:
-    """Smallest lambda in (0, top] with T(lambda) <= s_target (T decreases with lambda)."""
+def _smallest_lambda(s_target: float, time: Callable[[float], float], top: float) -> float:
+    """Smallest lambda in (0, top] with time(lambda) <= s_target (it decreases with lambda)."""
     lo, hi = 1e-3, top
     for _ in range(100):
         mid = math.sqrt(lo * hi)
-        if settling(mid, a, theta0, eps) <= s_target:
+        if time(mid) <= s_target:
             hi = mid
         else:
             lo = mid
@@ -246,10 +271,14 @@ def design(
     period_s: float = 0.004,
     lag_s: float = 0.0,
     link_delay_s: float = LINK_DELAY_S,
+    surface_accel_fraction: float | None = None,
 ) -> Design:
     """The gains of the module docstring's rules; DesignError for a target beyond reach.
     ``period_s`` the control period h, ``lag_s`` the motor time constant, ``link_delay_s``
-    the round-trip delay the linear loop keeps its margin with."""
+    the round-trip delay the linear loop keeps its margin with. ``surface_accel_fraction``
+    (beta) designs for the limited surface: the braking curve at D = beta a carries the
+    authority, so lambda is no longer capped by lambda_auth (reported as LAMBDA_MAX), and
+    T(lambda) is :func:`settling_limited`."""
     if not (math.isfinite(settling_s) and settling_s > 0.0):
         raise DesignError(f"settling time must be a positive number of seconds, {settling_s}")
     if not (math.isfinite(disturbance_bound) and disturbance_bound >= 0.0):
@@ -261,20 +290,34 @@ def design(
         raise DesignError("the start attitude is the goal: nothing to settle from")
     eps = BAND * total / math.sqrt(3.0)
     acc = [t / j for t, j in zip(torque_limit, inertia, strict=True)]
-    auth = [lambda_auth(a, th) for a, th in zip(acc, theta, strict=True)]
+    beta = surface_accel_fraction
+    if beta is not None and not 0.0 < beta <= 1.0:
+        raise DesignError(f"surface acceleration fraction must be within (0, 1], got {beta}")
+    times = [_settle_fn(a, th, eps, beta) for a, th in zip(acc, theta, strict=True)]
+    if beta is None:
+        auth = [lambda_auth(a, th) for a, th in zip(acc, theta, strict=True)]
+    else:
+        auth = [LAMBDA_MAX] * 3
     lam = 1e-3
     for i, name in enumerate(("roll", "pitch", "yaw")):
-        need = settling(auth[i], acc[i], theta[i], eps)
+        need = times[i](auth[i])
         if need > settling_s:
             raise DesignError(
                 f"settling in {settling_s:g} s is beyond the torque authority: {name} "
                 f"({torque_limit[i]:.3g} N m, {math.degrees(theta[i]):.1f} deg to go) needs at "
                 f"least {need:.2f} s"
             )
-        lam = max(lam, _smallest_lambda(settling_s, acc[i], theta[i], eps, auth[i]))
-    pred = [settling(lam, a, th, eps) for a, th in zip(acc, theta, strict=True)]
+        lam = max(lam, _smallest_lambda(settling_s, times[i], auth[i]))
+    pred = [t(lam) for t in times]
     g = _gains(lam, inertia, disturbance_bound, lag_s, link_delay_s + period_s / 2.0)
     return g._replace(pred, auth, lag_s + period_s / 2.0)
+
+
+def _settle_fn(a: float, theta0: float, eps: float, beta: float | None) -> Callable[[float], float]:
+    """T(lambda) of one axis: linear surface (beta None) or limited at D = beta a."""
+    if beta is None:
+        return lambda lam: settling(lam, a, theta0, eps)
+    return lambda lam: settling_limited(lam, a, beta * a, theta0, eps)
 
 
 def _gains(

@@ -23,9 +23,13 @@ def _r(v: tuple[float, ...]) -> list[float]:
     return [float(f"{x:.4g}") for x in v]
 
 
-def changes_of(d: design.Design, bound: float) -> dict[str, Any]:
+def changes_of(d: design.Design, bound: float, beta: float | None = None) -> dict[str, Any]:
     """The [controller] keys the design sets (values rounded to 4 significant digits)."""
+    surface: dict[str, Any] = {"controller.surface": "linear"}
+    if beta is not None:
+        surface = {"controller.surface": "limited", "controller.surface_accel_fraction": beta}
     return {
+        **surface,
         "controller.kind": "sta",
         "controller.discretization": "proper",
         "controller.anti_windup": True,
@@ -39,23 +43,43 @@ def changes_of(d: design.Design, bound: float) -> dict[str, Any]:
     }
 
 
-def header(
-    source: str, settling_s: float, bound: float, d: design.Design, link_delay_s: float
-) -> str:
-    pred = ", ".join(f"{x:.2f}" for x in d.predicted_settling_s)
-    auth = ", ".join(f"{x:.3g}" for x in d.lambda_auth)
-    return "\n".join(
-        [
-            "# Produced by the gain designer (qst_mav/control/design.py):",
-            f"#   qst-mav gains {source} --design --settling-s {settling_s:g} "
-            f"--disturbance-bound {bound:g} --link-delay-s {link_delay_s:g}",
-            "# Rules (pydoc qst_mav.control.design): lambda the smallest that settles (2 %) in "
-            "S from",
+def _lambda_rule(d: design.Design, beta: float | None) -> list[str]:
+    if beta is None:
+        auth = ", ".join(f"{x:.3g}" for x in d.lambda_auth)
+        return [
             "# experiment.initial_attitude within the torque authority (reaching at the limit, "
             "then",
             f"# exp(-lambda t / 2)), and at most lambda_auth ({auth}), where the surface asks "
             f"for {design.BETA:.0%}",
-            "# of the authority; k3 = lambda J_min / J; k4 the largest (up to (k3 / (2 "
+            "# of the authority;",
+        ]
+    return [
+        "# experiment.initial_attitude on the limited surface (reaching at the limit, the "
+        f"braking curve at {beta:g} x",
+        "# the authority, then exp(-lambda t / 2) from theta_lin = 4 D / lambda^2); no "
+        "lambda_auth cap",
+    ]
+
+
+def header(
+    source: str,
+    settling_s: float,
+    bound: float,
+    d: design.Design,
+    link_delay_s: float,
+    beta: float | None = None,
+) -> str:
+    pred = ", ".join(f"{x:.2f}" for x in d.predicted_settling_s)
+    flag = "" if beta is None else f" --surface-accel-fraction {beta:g}"
+    return "\n".join(
+        [
+            "# Produced by the gain designer (qst_mav/control/design.py):",
+            f"#   qst-mav gains {source} --design --settling-s {settling_s:g} "
+            f"--disturbance-bound {bound:g} --link-delay-s {link_delay_s:g}{flag}",
+            "# Rules (pydoc qst_mav.control.design): lambda the smallest that settles (2 %) in "
+            "S from",
+            *_lambda_rule(d, beta),
+            "# k3 = lambda J_min / J; k4 the largest (up to (k3 / (2 "
             f"{design.ZETA_MIN}))^2) keeping a {design.PM_MIN_DEG:g} deg phase margin",
             f"# with a {link_delay_s * 1e3:g} ms round trip, the motor lag and h / 2; "
             "k1 the one whose describing-function",
@@ -72,7 +96,11 @@ def header(
 
 
 def render(
-    cfg: Config, settling_s: float, bound: float, link_delay_s: float = design.LINK_DELAY_S
+    cfg: Config,
+    settling_s: float,
+    bound: float,
+    link_delay_s: float = design.LINK_DELAY_S,
+    beta: float | None = None,
 ) -> str:
     """The designed configuration's TOML text (DesignError for a target beyond reach)."""
     from qst_mav import configfile
@@ -86,11 +114,12 @@ def render(
         period_s=1.0 / cfg.controller.rate_hz,
         lag_s=cfg.actuators.time_constant_s,
         link_delay_s=link_delay_s,
+        surface_accel_fraction=beta,
     )
     with open(cfg.source, "rb") as fh:
         raw = tomllib.load(fh)
-    text = configfile.dumps(configfile.edit(raw, changes_of(d, bound)))
-    return header(Path(cfg.source).name, settling_s, bound, d, link_delay_s) + text
+    text = configfile.dumps(configfile.edit(raw, changes_of(d, bound, beta)))
+    return header(Path(cfg.source).name, settling_s, bound, d, link_delay_s, beta) + text
 
 
 def run(cfg: Config, args: argparse.Namespace) -> int:
@@ -99,7 +128,10 @@ def run(cfg: Config, args: argparse.Namespace) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     try:
-        text = render(cfg, args.settling_s, args.disturbance_bound, args.link_delay_s)
+        text = render(
+            cfg, args.settling_s, args.disturbance_bound, args.link_delay_s,
+            args.surface_accel_fraction,
+        )  # fmt: skip
     except design.DesignError as exc:
         print(f"qst-mav gains: error: {exc}", file=sys.stderr)
         return 2

@@ -37,6 +37,8 @@ def _sta(cfg: Config) -> AttitudeController:
         k4=c.k4,
         actuator_time_constant_s=cfg.actuators.time_constant_s,
         perturbation_filter_s=c.perturbation_filter_s,
+        surface=c.surface,
+        surface_accel_fraction=c.surface_accel_fraction,
     )
 
 

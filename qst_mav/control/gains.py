@@ -256,6 +256,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="T",
         help="round-trip link delay the design keeps its phase margin with (default 0.030)",
     )
+    d.add_argument(
+        "--surface-accel-fraction",
+        type=float,
+        metavar="B",
+        help="design for the limited surface, braking at B x the authority far from the goal",
+    )
     d.add_argument("--out", metavar="FILE", help="write the designed config here (else print)")
     p.add_argument(
         "--h-max",

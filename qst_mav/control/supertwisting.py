@@ -44,6 +44,18 @@ but the exact 180 deg one, where the shortest-path sign switches (almost global)
 from the paper in three places: the error is a rotation (invariant to the sign of q), the rate
 error is compared in one frame, and the feed-forward carries the frame-rotation term.
 
+Surface (``surface``): ``linear`` is eq 17, ``s = e_w + Lambda e_q``; on s = 0 the loop asks
+for the deceleration lambda / 2 |omega|, which from far away exceeds any authority unless lambda
+is small (the gain designer's lambda_auth). ``limited`` (multiplicative error only) replaces
+``Lambda e_q`` per axis by ``phi(e_q)``, linear with slope lambda near zero and, beyond ``e_lin
+= 2 D / lambda^2``, the braking curve ``phi(e) = sign(e) (4 D (|e| - e_lin / 2))^(1/2)``, D =
+``surface_accel_fraction`` tau_max / J: with e' = omega / 2 (small angles) a motion on s = 0
+decelerates at exactly D there, and at most D in the linear part. phi is C1 (value lambda e_lin
+and slope lambda at e_lin), the shape of ArduPilot's ``sqrt_controller`` (AC_AttitudeControl)
+in the e_q coordinate. Eq 23's feed-forward then carries ``phi'(e_q) e_q'`` in place of
+``lambda e_q'``, ``phi'(e) = 2 D / |phi(e)|`` on the curve. So lambda sets only the final
+approach (exp(-lambda t / 2)) and the rest noise, no longer the authority far away.
+
 Saturation: per-axis torque limits (``cfg.torque_limits_nm()``). z is limited to what the
 limits leave after the feed-forward, so the command never exceeds them; the integral term is
 kept from winding up (anti-windup, :mod:`qst_mav.control.sta`): ``|nu| <= tau_max / J``, and
@@ -72,11 +84,21 @@ from qst_mav.control.interface import Bool3, ControlStatus
 from qst_mav.control.reference import RefSample
 from qst_mav.types import Quat, Vec3
 
-__all__ = ["DISCRETIZATIONS", "ERRORS", "Bool3", "ControlStatus", "SuperTwistingController"]
+__all__ = [
+    "DISCRETIZATIONS",
+    "ERRORS",
+    "SURFACES",
+    "Bool3",
+    "ControlStatus",
+    "SuperTwistingController",
+    "limited_terms",
+    "surface_limited",
+]
 
 RAD2DEG = 180.0 / math.pi
 ERRORS = ("multiplicative", "paper")
 DISCRETIZATIONS = ("implicit", "explicit", "proper")
+SURFACES = ("linear", "limited")
 # (s0, s1, s2, a_ff x, y, z): the sliding variable (eq 17) and the feed-forward (eq 23)
 Terms = tuple[float, float, float, float, float, float]
 
@@ -86,14 +108,15 @@ def _angle_deg(q: Quat, q_d: Quat) -> float:
     return 2.0 * math.acos(d if d < 1.0 else 1.0) * RAD2DEG
 
 
-def multiplicative_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
-    """s (eq 17) and a_ff on the shortest-path error quaternion (module docstring); q unit."""
+def _error_parts(q: Quat, w: Vec3, ref: RefSample) -> tuple[float, ...]:
+    """The shortest-path error's pieces both surfaces use: ``e_q`` (3), ``e_w`` (3), ``2 e_q'``
+    (3) and the feed-forward without the surface's term, ``R^T omegadot_d - omega x (R^T
+    omega_d)`` (3); q unit."""
     qw, qx, qy, qz = q
     wx, wy, wz = w
     dw, dx, dy, dz = ref.q_d
     odx, ody, odz = ref.omega_d_rad_s
     adx, ady, adz = ref.omegadot_d_rad_s2
-    lx, ly, lz = lam
     # q_e = conj(q_d) * q = (eta, ex, ey, ez), shortest path (eta >= 0).
     eta = dw * qw + dx * qx + dy * qy + dz * qz
     ex = dw * qx - dx * qw - dy * qz + dz * qy
@@ -106,19 +129,51 @@ def multiplicative_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
     bx, by, bz = _rotate_inv(eta, ex, ey, ez, adx, ady, adz)
     # e_w = omega - R^T omega_d
     vx, vy, vz = wx - rx, wy - ry, wz - rz
-    # e_q' = 1/2 (eta I + [eps x]) e_w
-    tx = eta * vx + (ey * vz - ez * vy)
-    ty = eta * vy + (ez * vx - ex * vz)
-    tz = eta * vz + (ex * vy - ey * vx)
+    return (
+        ex, ey, ez, vx, vy, vz,
+        # 2 e_q' = (eta I + [eps x]) e_w
+        eta * vx + (ey * vz - ez * vy),
+        eta * vy + (ez * vx - ex * vz),
+        eta * vz + (ex * vy - ey * vx),
+        bx - (wy * rz - wz * ry),
+        by - (wz * rx - wx * rz),
+        bz - (wx * ry - wy * rx),
+    )  # fmt: skip
+
+
+def multiplicative_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
+    """s (eq 17) and a_ff on the shortest-path error quaternion (module docstring); q unit."""
+    ex, ey, ez, vx, vy, vz, tx, ty, tz, fx, fy, fz = _error_parts(q, w, ref)
+    lx, ly, lz = lam
     # a_ff = R^T omegadot_d - omega x (R^T omega_d) - 1/2 Lambda T(q_e) e_w
     return (
         vx + lx * ex,
         vy + ly * ey,
         vz + lz * ez,
-        bx - (wy * rz - wz * ry) - 0.5 * lx * tx,
-        by - (wz * rx - wx * rz) - 0.5 * ly * ty,
-        bz - (wx * ry - wy * rx) - 0.5 * lz * tz,
+        fx - 0.5 * lx * tx,
+        fy - 0.5 * ly * ty,
+        fz - 0.5 * lz * tz,
     )
+
+
+def surface_limited(e: float, lam: float, d: float) -> tuple[float, float]:
+    """``(phi(e), phi'(e))`` of the limited surface (module docstring), d = D > 0."""
+    a = e if e >= 0.0 else -e
+    e_lin = 2.0 * d / (lam * lam)
+    if a <= e_lin:
+        return lam * e, lam
+    r = math.sqrt(4.0 * d * (a - 0.5 * e_lin))
+    return (r if e >= 0.0 else -r), 2.0 * d / r
+
+
+def limited_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3, dlim: Vec3) -> Terms:
+    """:func:`multiplicative_terms` on the limited surface: ``s = e_w + phi(e_q)``, the
+    feed-forward with ``phi'(e_q) e_q'`` (module docstring, "Surface"); q unit."""
+    ex, ey, ez, vx, vy, vz, tx, ty, tz, fx, fy, fz = _error_parts(q, w, ref)
+    px, gx = surface_limited(ex, lam[0], dlim[0])
+    py, gy = surface_limited(ey, lam[1], dlim[1])
+    pz, gz = surface_limited(ez, lam[2], dlim[2])
+    return (vx + px, vy + py, vz + pz, fx - 0.5 * gx * tx, fy - 0.5 * gy * ty, fz - 0.5 * gz * tz)
 
 
 def paper_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
@@ -173,6 +228,8 @@ class SuperTwistingController:
         k4: Sequence[float] = (0.0, 0.0, 0.0),
         actuator_time_constant_s: float = 0.0,
         perturbation_filter_s: float = 0.0,
+        surface: str = "linear",
+        surface_accel_fraction: float = 0.5,
     ) -> None:
         if error not in ERRORS:
             raise ValueError(f"error formulation {error!r} is not one of {', '.join(ERRORS)}")
@@ -193,6 +250,7 @@ class SuperTwistingController:
         self.anti_windup = anti_windup
         self._step = sta.implicit_step if discretization == "implicit" else sta.explicit_step
         self._terms = multiplicative_terms if error == "multiplicative" else paper_terms
+        self._set_surface(surface, surface_accel_fraction)
         self._corrective = (
             self._corrective_proper if discretization == "proper" else self._corrective_classic
         )
@@ -215,6 +273,28 @@ class SuperTwistingController:
         self.actuator_time_constant_s = t_m
         self.perturbation_filter_s = t_p
         self._alpha_h = (-1.0, 1.0)  # (h, alpha of eq P3f at h), cached
+
+    def _set_surface(self, surface: str, fraction: float) -> None:
+        if surface not in SURFACES:
+            raise ValueError(f"surface {surface!r} is not one of {', '.join(SURFACES)}")
+        self.surface = surface
+        if surface == "linear":
+            return
+        if self.error != "multiplicative":
+            raise ValueError('surface "limited" needs the multiplicative error')
+        if not (0.0 < fraction <= 1.0) or math.isinf(self.torque_limit_nm[0]):
+            raise ValueError(
+                f'surface "limited" needs torque limits and 0 < surface_accel_fraction <= 1, '
+                f"got {fraction!r}"
+            )
+        (tx, ty, tz), (jx, jy, jz) = self.torque_limit_nm, self.inertia
+        dlim = (fraction * tx / jx, fraction * ty / jy, fraction * tz / jz)
+        self.surface_decel_rad_s2 = dlim
+
+        def terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
+            return limited_terms(q, w, ref, lam, dlim)
+
+        self._terms = terms
 
     def reset(self) -> None:
         """Clear the integral terms (eq 24's integral starts again from 0) and, for the proper
