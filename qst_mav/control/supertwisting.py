@@ -78,6 +78,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from qst_mav import quat
 from qst_mav.control import sta
 from qst_mav.control.checks import vec3
 from qst_mav.control.interface import Bool3, ControlStatus
@@ -99,6 +100,7 @@ RAD2DEG = 180.0 / math.pi
 ERRORS = ("multiplicative", "paper")
 DISCRETIZATIONS = ("implicit", "explicit", "proper")
 SURFACES = ("linear", "limited")
+_ZERO3: Vec3 = (0.0, 0.0, 0.0)
 # (s0, s1, s2, a_ff x, y, z): the sliding variable (eq 17) and the feed-forward (eq 23)
 Terms = tuple[float, float, float, float, float, float]
 
@@ -108,15 +110,14 @@ def _angle_deg(q: Quat, q_d: Quat) -> float:
     return 2.0 * math.acos(d if d < 1.0 else 1.0) * RAD2DEG
 
 
-def _error_parts(q: Quat, w: Vec3, ref: RefSample) -> tuple[float, ...]:
-    """The shortest-path error's pieces both surfaces use: ``e_q`` (3), ``e_w`` (3), ``2 e_q'``
-    (3) and the feed-forward without the surface's term, ``R^T omegadot_d - omega x (R^T
-    omega_d)`` (3); q unit."""
+def multiplicative_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
+    """s (eq 17) and a_ff on the shortest-path error quaternion (module docstring); q unit."""
     qw, qx, qy, qz = q
     wx, wy, wz = w
     dw, dx, dy, dz = ref.q_d
     odx, ody, odz = ref.omega_d_rad_s
     adx, ady, adz = ref.omegadot_d_rad_s2
+    lx, ly, lz = lam
     # q_e = conj(q_d) * q = (eta, ex, ey, ez), shortest path (eta >= 0).
     eta = dw * qw + dx * qx + dy * qy + dz * qz
     ex = dw * qx - dx * qw - dy * qz + dz * qy
@@ -129,30 +130,18 @@ def _error_parts(q: Quat, w: Vec3, ref: RefSample) -> tuple[float, ...]:
     bx, by, bz = _rotate_inv(eta, ex, ey, ez, adx, ady, adz)
     # e_w = omega - R^T omega_d
     vx, vy, vz = wx - rx, wy - ry, wz - rz
-    return (
-        ex, ey, ez, vx, vy, vz,
-        # 2 e_q' = (eta I + [eps x]) e_w
-        eta * vx + (ey * vz - ez * vy),
-        eta * vy + (ez * vx - ex * vz),
-        eta * vz + (ex * vy - ey * vx),
-        bx - (wy * rz - wz * ry),
-        by - (wz * rx - wx * rz),
-        bz - (wx * ry - wy * rx),
-    )  # fmt: skip
-
-
-def multiplicative_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3) -> Terms:
-    """s (eq 17) and a_ff on the shortest-path error quaternion (module docstring); q unit."""
-    ex, ey, ez, vx, vy, vz, tx, ty, tz, fx, fy, fz = _error_parts(q, w, ref)
-    lx, ly, lz = lam
+    # e_q' = 1/2 (eta I + [eps x]) e_w
+    tx = eta * vx + (ey * vz - ez * vy)
+    ty = eta * vy + (ez * vx - ex * vz)
+    tz = eta * vz + (ex * vy - ey * vx)
     # a_ff = R^T omegadot_d - omega x (R^T omega_d) - 1/2 Lambda T(q_e) e_w
     return (
         vx + lx * ex,
         vy + ly * ey,
         vz + lz * ez,
-        fx - 0.5 * lx * tx,
-        fy - 0.5 * ly * ty,
-        fz - 0.5 * lz * tz,
+        bx - (wy * rz - wz * ry) - 0.5 * lx * tx,
+        by - (wz * rx - wx * rz) - 0.5 * ly * ty,
+        bz - (wx * ry - wy * rx) - 0.5 * lz * tz,
     )
 
 
@@ -169,7 +158,13 @@ def surface_limited(e: float, lam: float, d: float) -> tuple[float, float]:
 def limited_terms(q: Quat, w: Vec3, ref: RefSample, lam: Vec3, dlim: Vec3) -> Terms:
     """:func:`multiplicative_terms` on the limited surface: ``s = e_w + phi(e_q)``, the
     feed-forward with ``phi'(e_q) e_q'`` (module docstring, "Surface"); q unit."""
-    ex, ey, ez, vx, vy, vz, tx, ty, tz, fx, fy, fz = _error_parts(q, w, ref)
+    # lambda 0: s = e_w and a_ff without the surface's term (exact: x + 0 e = x); the default
+    # linear path stays one inline function (a shared helper cost it ~1 us per cycle)
+    vx, vy, vz, fx, fy, fz = multiplicative_terms(q, w, ref, _ZERO3)
+    eta, ex, ey, ez = quat.error(q, ref.q_d)
+    tx = eta * vx + (ey * vz - ez * vy)
+    ty = eta * vy + (ez * vx - ex * vz)
+    tz = eta * vz + (ex * vy - ey * vx)
     px, gx = surface_limited(ex, lam[0], dlim[0])
     py, gy = surface_limited(ey, lam[1], dlim[1])
     pz, gz = surface_limited(ez, lam[2], dlim[2])
@@ -282,7 +277,7 @@ class SuperTwistingController:
             return
         if self.error != "multiplicative":
             raise ValueError('surface "limited" needs the multiplicative error')
-        if not (0.0 < fraction <= 1.0) or math.isinf(self.torque_limit_nm[0]):
+        if not (0.0 < fraction <= 1.0) or not all(map(math.isfinite, self.torque_limit_nm)):
             raise ValueError(
                 f'surface "limited" needs torque limits and 0 < surface_accel_fraction <= 1, '
                 f"got {fraction!r}"

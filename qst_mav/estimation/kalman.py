@@ -484,11 +484,12 @@ class RateEstimator:
         """One gated attitude update; at the filter's time (tau 0) by slices of P."""
         if gate is None:
             gate = self.settings.gate_sigma
-        z = self._attitude_z(q_m, tau)
-        if tau <= 0.0:
+        if tau <= 0.0:  # (every cycle: the innovation inline)
+            z = attitude_innovation(self._q, q_m)
             dx = self._cov.update_attitude(z, self._r_att, gate)
         else:
             # The measurement is tau older than the filter: compare with the nominal then.
+            z = self._attitude_z(q_m, tau)
             dx = self._cov.update(z, _h_attitude(tau), self._R_att, gate)
         if dx is None:
             return False
