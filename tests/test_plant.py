@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
@@ -481,3 +482,87 @@ def test_rk4_step_is_the_generic_rk4_of_f_bit_for_bit() -> None:
 def test_sensor_rotation_is_the_composition_bit_for_bit(q, r):
     """The attitude sensor's written-out noise rotation is ``q * from_rotvec(r)``."""
     assert rotated(q, *r) == quat.mul(q, quat.from_rotvec(r))
+
+
+_FINITE = st.floats(-1e3, 1e3, allow_nan=False) | st.floats(-1e-6, 1e-6, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.tuples(*[_FINITE] * 7),
+    st.tuples(*[_FINITE] * 3),
+    st.tuples(*[st.floats(1e-4, 10.0)] * 3),
+    st.sampled_from((1e-3, 2.5e-4, 0.004, 0.0037)),
+)
+def test_the_compiled_rk4_gives_the_bits_of_the_python_one(x, u, j, h) -> None:
+    """numba compiles :func:`rk4` without fast-math: the same IEEE operations in the same
+    order, so the plant's numbers do not depend on whether numba is installed."""
+    pytest.importorskip("numba")
+    from qst_mav.sitl.plant import dynamics
+
+    k = dynamics.kernel()
+    assert k is not dynamics.rk4 or os.environ.get("QST_MAV_JIT") == "0"
+
+    def outcome(fn: Any) -> object:
+        try:
+            return fn(x, u, *j, h)
+        except ZeroDivisionError:  # a zero quaternion: both raise
+            return ZeroDivisionError
+
+    assert outcome(k) == outcome(dynamics.rk4)
+
+
+def test_hard_stops_skip_the_atan2_only_inside_the_roll_limit() -> None:
+    """The stops' quick test (``|a| < tan(limit) b``) decides as the roll angle does, also
+    within a hair of the limit on both sides."""
+    from qst_mav.sitl.plant.mechanics import HardStops
+
+    lim = math.radians(37.5)
+    stops = HardStops(lim, lim)
+    rng = np.random.default_rng(5)
+    for i in range(4000):
+        roll = lim + (rng.uniform(-1e-9, 1e-9) if i % 2 else rng.uniform(-1.5, 1.5))
+        q = quat.from_euler(roll, rng.uniform(-0.5, 0.5), rng.uniform(-3.0, 3.0))
+        x = (*q, *rng.standard_normal(3).tolist())
+        qw, qx, qy, qz = q
+        r = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+        p = abs(2.0 * (qw * qy - qx * qz)) > math.sin(lim)
+        assert (stops.apply(x) is x) == (abs(r) <= lim and not p)
+
+
+def test_a_pulse_only_disturbance_is_the_constant_outside_its_pulses() -> None:
+    """The plant skips ``Disturbances.at`` outside ``busy``: the torque it holds is at()'s."""
+    from qst_mav.sitl.plant.disturbances import Disturbances
+
+    pulses = [
+        {"t_s": 0.05, "axis": "pitch", "magnitude_nm": 0.3, "duration_s": 0.02},
+        {"t_s": 0.1, "axis": "roll+pitch", "magnitude_nm": -0.2, "duration_s": 0.01},
+    ]
+    cfg = make("quanser_3dof", disturbance={"constant_nm": [0.01, -0.02, 0.03], "pulses": pulses})
+    plant = Plant.from_config(cfg, np.random.default_rng(0))
+    twin = Disturbances(cfg.disturbance, plant.step_s, np.random.default_rng(1))
+    assert plant.disturbances.busy == (50, 110)
+    for k in range(150):
+        plant.step()
+        assert plant.disturbance_nm == twin.at(k)
+    quiet = make("quanser_3dof", disturbance={"constant_nm": [0.01, 0.0, 0.0], "pulses": []})
+    assert Disturbances(quiet.disturbance, 0.001, np.random.default_rng(0)).busy == (0, 0)
+
+
+def test_qst_mav_jit_0_flies_the_python_rk4_to_the_same_run(monkeypatch) -> None:
+    """A closed-loop run (rig, pulses, the STA) with the compiled kernel and with the Python
+    one: the same trace to the bit."""
+    pytest.importorskip("numba")
+    from qst_mav.compare.runs import Task, fly
+
+    def run() -> tuple[object, ...]:
+        trace = fly(Task("sta-designed", "pulses", 0, 1.5))[0]
+        return tuple(np.asarray(v).tobytes() for v in vars(trace).values())
+
+    from qst_mav.sitl.plant import dynamics
+
+    monkeypatch.delenv("QST_MAV_JIT", raising=False)
+    compiled = run()
+    monkeypatch.setenv("QST_MAV_JIT", "0")
+    assert dynamics.kernel() is dynamics.rk4
+    assert run() == compiled

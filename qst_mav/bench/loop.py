@@ -23,6 +23,8 @@ from qst_mav import blas
 from qst_mav.compare import campaign, engines
 from qst_mav.compare.runs import Task, fly
 from qst_mav.compare.scenarios import SCENARIOS
+from qst_mav.sitl.plant.dynamics import kernel
+from qst_mav.sitl.plant.dynamics import rk4 as rk4_py
 
 ISSUE_SIM_S = 5 * 10 * 20 * 20.0  # the issue's campaign, in simulated seconds
 
@@ -83,6 +85,8 @@ def _campaign(args: argparse.Namespace, controllers: tuple[str, ...], engine: st
 
 def run(args: argparse.Namespace) -> int:
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    rk4 = "python (QST_MAV_JIT=0 or no numba)" if kernel() is rk4_py else "numba"
+    print(f"plant RK4: {rk4}")
     controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
     print(
         f"in-process closed loop, rig, stabilisation run of {args.duration:g} s, best of ", end=""

@@ -206,8 +206,13 @@ def _vehicle(cfg: Config, plant: Plant, link: _Wire, lockstep: bool) -> PlantVeh
     ):
         if hz > 0.0:
             v.on_message(link.interval(mid, hz), plant.t_s)
-    # Nobody reads these here, and they draw no noise: off, so the run costs less.
-    for mid in (mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET, mavlink.MAVLINK_MSG_ID_SIM_STATE):
+    # Nobody reads these here: off, so the run costs less. ATTITUDE shares the steps (and so
+    # the noise draws) of ATTITUDE_QUATERNION; the others draw none.
+    for mid in (
+        mavlink.MAVLINK_MSG_ID_ATTITUDE,
+        mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+        mavlink.MAVLINK_MSG_ID_SIM_STATE,
+    ):
         v.set_interval(mid, -1, plant.t_s)
     return v
 

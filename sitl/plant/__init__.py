@@ -44,7 +44,7 @@ from qst_mav.encoder_model import (
 from qst_mav.samples import AttitudeSample, GyroSample
 from qst_mav.sitl.plant.actuators import G_M_S2, Actuators, Volts4
 from qst_mav.sitl.plant.disturbances import Disturbances
-from qst_mav.sitl.plant.dynamics import OMEGA, BodyParams, Q, State, f, rk4_step
+from qst_mav.sitl.plant.dynamics import OMEGA, BodyParams, Q, State, f, kernel, rk4_step
 from qst_mav.sitl.plant.mechanics import HardStops
 from qst_mav.sitl.plant.sensors import AttitudeSensor, DelayLine, Gyro
 from qst_mav.types import Quat, Vec3
@@ -108,6 +108,7 @@ class Plant:
         pc, sc = cfg.plant, cfg.sensors
         self.cfg = cfg
         self.params = BodyParams(*pc.inertia_kg_m2)
+        self._rk4 = kernel()  # rk4, compiled when numba is there (the same bits)
         self.step_s = pc.step_s
         self._k = 0
         self._t_goal_s = 0.0
@@ -241,10 +242,12 @@ class Plant:
         k = self._k
         tau = self.actuators.step()
         dist = self.disturbances
-        d = dist.constant_nm if dist.constant_only else dist.at(k)
+        lo, hi = dist.busy
+        d = dist.at(k) if lo <= k < hi else dist.constant_nm
         self._tau_applied = tau
         self.disturbance_nm = d
-        x = rk4_step(k * h, self._x, (tau[0] + d[0], tau[1] + d[1], tau[2] + d[2]), self.params, h)
+        p = self.params
+        x = self._rk4(self._x, (tau[0] + d[0], tau[1] + d[1], tau[2] + d[2]), p.jx, p.jy, p.jz, h)
         stops = self.stops
         if stops.active:
             x = stops.apply(x)

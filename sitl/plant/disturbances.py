@@ -57,8 +57,14 @@ class Disturbances:
         self._sine_on = any(a > 0.0 for a in dc.sine_amplitude_nm)
         self._sine_w = 2.0 * math.pi * dc.sine_frequency_hz
         self._sine_phase: Vec3 = dc.sine_phase_rad
-        # Nothing but the constant (which the parameter protocol may change): at() is it.
-        self.constant_only = not (self._sine_on or self._pulses or self._rand_std > 0.0)
+        # The steps [lo, hi) where at() adds more than the constant (which the parameter
+        # protocol may change): outside them d is the constant, and the plant skips at().
+        if self._sine_on or self._rand_std > 0.0:
+            self.busy = (0, 1 << 62)
+        elif self._pulses:
+            self.busy = (min(p[0] for p in self._pulses), max(p[1] for p in self._pulses))
+        else:
+            self.busy = (0, 0)
 
     def at(self, k: int) -> Vec3:
         """d held over step k: constant + scheduled pulses + a sinusoid (its value at the

@@ -11,12 +11,13 @@ paper's model has none.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from qst_mav.types import Vec3
 
-__all__ = ["OMEGA", "BodyParams", "Q", "State", "f", "rk4_step"]
+__all__ = ["OMEGA", "BodyParams", "Q", "State", "f", "kernel", "rk4", "rk4_step"]
 
 # Named slices of the 7-float state tuple x.
 Q = slice(0, 4)
@@ -54,17 +55,21 @@ def f(t: float, x: Sequence[float], u: Vec3, p: BodyParams) -> State:
 
 
 def rk4_step(t: float, x: State, u: Vec3, p: BodyParams, h: float) -> State:
-    """One classical RK4 step of :func:`f` with u held, then the quaternion renormalized.
+    """One classical RK4 step of :func:`f` with u held, then the quaternion renormalized
+    (:func:`rk4` with p's inertia; t is unused, f is autonomous)."""
+    return rk4(x, u, p.jx, p.jy, p.jz, h)
 
-    :func:`f`'s four stages inline on floats (the hot path), bit-identical to the generic form
-    (``tests/test_plant.py``): the quaternion rates are kept doubled, f's ``0.5 *`` moved into
-    the step sizes (``h/4``, ``h/12``); a factor of two is exact and commutes with every
-    rounding (away from subnormals). t is unused (f is autonomous)."""
+
+def rk4(x: State, u: Vec3, jx: float, jy: float, jz: float, h: float) -> State:
+    """:func:`rk4_step`'s arithmetic: :func:`f`'s four stages inline on floats (the hot
+    path), bit-identical to the generic form (``tests/test_plant.py``). The quaternion rates
+    are kept doubled, f's ``0.5 *`` moved into the step sizes (``h/4``, ``h/12``); a factor of
+    two is exact and commutes with every rounding (away from subnormals). Plain float
+    operations only, so :func:`kernel` can compile it to the same bits."""
     hh = 0.5 * h
     hq = 0.5 * hh  # (h/2) * 0.5
     h6 = h / 6.0
     h12 = 0.5 * h6  # (h/6) * 0.5
-    jx, jy, jz = p.jx, p.jy, p.jz
     cx, cy, cz = jz - jy, jx - jz, jy - jx
     u0, u1, u2 = u
     x0, x1, x2, x3, x4, x5, x6 = x
@@ -112,3 +117,26 @@ def rk4_step(t: float, x: State, u: Vec3, p: BodyParams, h: float) -> State:
     z5 = x5 + h6 * (a5 + 2.0 * b5 + 2.0 * c5 + (u1 - cy * s6 * s4) / jy)
     z6 = x6 + h6 * (a6 + 2.0 * b6 + 2.0 * c6 + (u2 - cz * s4 * s5) / jz)
     return (y0 * n, y1 * n, y2 * n, y3 * n, z4, z5, z6)
+
+
+Rk4 = Callable[[State, Vec3, float, float, float, float], State]
+_SIGNATURE = "UniTuple(float64, 7)(UniTuple(float64, 7), UniTuple(float64, 3), f8, f8, f8, f8)"
+_compiled: list[Rk4] = []  # the compiled rk4, once per process
+
+
+def kernel() -> Rk4:
+    """:func:`rk4` compiled by numba, else :func:`rk4` itself (numba missing, or
+    ``QST_MAV_JIT=0``). The same bits either way: numba compiles without fast-math, so every
+    product, sum, quotient and the square root are the IEEE operations Python performs, in
+    the same order, none fused (``tests/test_plant.py`` checks both against each other). The
+    plant's step is a fifth of the in-process loop's time; compiled it costs a fifth of that.
+    Cached on disk (``cache=True``): a fresh process loads it in milliseconds."""
+    if os.environ.get("QST_MAV_JIT", "1") == "0":
+        return rk4
+    if not _compiled:
+        try:
+            import numba
+        except ImportError:
+            return rk4
+        _compiled.append(numba.njit(_SIGNATURE, cache=True)(rk4))
+    return _compiled[0]

@@ -27,6 +27,13 @@ class HardStops:
         self.pitch_rad = pitch_rad
         self.active = roll_rad is not None or pitch_rad is not None
         self._sin_pitch = math.sin(pitch_rad) if pitch_rad is not None else 2.0
+        # |roll| < limit for sure when |a| < tan(limit) b, b > 0 (roll = atan2(a, b)), with a
+        # margin far above atan2's and tan's rounding: most steps skip the atan2. -1: never.
+        self._tan_roll = (
+            math.tan(roll_rad) * (1.0 - 1e-6)
+            if roll_rad is not None and 0.0 < roll_rad < 0.5 * math.pi
+            else -1.0
+        )
         self.contact: tuple[int, int] = (0, 0)  # (roll, pitch): -1, 0, +1
 
     def apply(self, x: State) -> State:
@@ -37,8 +44,9 @@ class HardStops:
         lim_r = self.roll_rad
         need = abs(sinp) > self._sin_pitch
         if not need and lim_r is not None:
-            roll = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-            need = abs(roll) > lim_r
+            a, b = 2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy)
+            if not abs(a) < self._tan_roll * b:  # else inside: no atan2
+                need = abs(math.atan2(a, b)) > lim_r
         if not need:
             self.contact = (0, 0)
             return x
