@@ -566,3 +566,26 @@ def test_qst_mav_jit_0_flies_the_python_rk4_to_the_same_run(monkeypatch) -> None
     monkeypatch.setenv("QST_MAV_JIT", "0")
     assert dynamics.kernel() is dynamics.rk4
     assert run() == compiled
+
+
+def test_a_cache_numba_cannot_load_costs_a_compile_and_a_failing_compile_the_python_rk4() -> None:
+    """``dynamics._compile``: the cached build first, then an uncached one, then rk4 itself
+    (with a warning naming the error)."""
+    from qst_mav.sitl.plant import dynamics
+
+    calls: list[bool] = []
+
+    class Numba:
+        def __init__(self, fail: set[bool]) -> None:
+            self.fail = fail
+
+        def njit(self, sig: str, cache: bool) -> Any:
+            calls.append(cache)
+            if cache in self.fail:
+                raise ModuleNotFoundError("No module named 'sitl'")
+            return lambda fn: ("compiled", fn)
+
+    assert dynamics._compile(Numba({True})) == ("compiled", dynamics.rk4)
+    assert calls == [True, False]
+    with pytest.warns(UserWarning, match="No module named 'sitl'"):
+        assert dynamics._compile(Numba({True, False})) is dynamics.rk4

@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, cast
 
 from qst_mav.types import Vec3
 
@@ -138,5 +140,19 @@ def kernel() -> Rk4:
             import numba
         except ImportError:
             return rk4
-        _compiled.append(numba.njit(_SIGNATURE, cache=True)(rk4))
+        _compiled.append(_compile(numba))
     return _compiled[0]
+
+
+def _compile(numba: Any) -> Rk4:
+    """The cached build; a cache it cannot load (written by another import path of this
+    module, say) costs a fresh compile, and a failing compile the Python kernel."""
+    for cache in (True, False):
+        try:
+            return cast(Rk4, numba.njit(_SIGNATURE, cache=cache)(rk4))
+        except Exception as e:  # numba's errors have no common root; rk4 gives the same bits
+            why = e
+    warnings.warn(
+        f"numba could not compile the plant's RK4 ({why}); flying the Python one", stacklevel=3
+    )
+    return rk4
