@@ -131,8 +131,9 @@ def kernel() -> Rk4:
     ``QST_MAV_JIT=0``). The same bits either way: numba compiles without fast-math, so every
     product, sum, quotient and the square root are the IEEE operations Python performs, in
     the same order, none fused (``tests/test_plant.py`` checks both against each other). The
-    plant's step is a fifth of the in-process loop's time; compiled it costs a fifth of that.
-    Cached on disk (``cache=True``): a fresh process loads it in milliseconds."""
+    Python RK4 was a seventh of the in-process loop's time; compiled it costs a fifth of that
+    (0.7 against 3.5 us). Cached on disk (``cache=True``): a later process loads it instead of
+    compiling (numba's import and the load, about 0.6 s)."""
     if os.environ.get("QST_MAV_JIT", "1") == "0":
         return rk4
     if not _compiled:
