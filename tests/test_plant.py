@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import struct
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -505,7 +506,7 @@ def test_the_compiled_rk4_gives_the_bits_of_the_python_one(x, u, j, h) -> None:
 
     def outcome(fn: Any) -> object:
         try:
-            return fn(x, u, *j, h)
+            return struct.pack("7d", *fn(x, u, *j, h))  # bytes: -0.0 is not 0.0 here
         except ZeroDivisionError:  # a zero quaternion: both raise
             return ZeroDivisionError
 
@@ -528,6 +529,12 @@ def test_hard_stops_skip_the_atan2_only_inside_the_roll_limit() -> None:
         r = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
         p = abs(2.0 * (qw * qy - qx * qz)) > math.sin(lim)
         assert (stops.apply(x) is x) == (abs(r) <= lim and not p)
+    # A 90 deg roll stop has no quick test: a roll past 135 deg (b < 0) is still caught.
+    wide = HardStops(0.5 * math.pi, None)
+    for roll_deg in (136.0, 170.0, -170.0, 179.9):
+        x = (*quat.from_euler(math.radians(roll_deg), 0.0, 0.0), 0.0, 0.0, 0.0)
+        assert wide.apply(x) is not x
+        assert wide.contact == (1 if roll_deg > 0 else -1, 0)
 
 
 def test_a_pulse_only_disturbance_is_the_constant_outside_its_pulses() -> None:

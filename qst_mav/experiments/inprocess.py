@@ -182,7 +182,6 @@ class _Wire:
 
 _SET_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
 _ATT_Q = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
-_ATT = mavlink.MAVLINK_MSG_ID_ATTITUDE
 _IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
 _SETPOINT = mavlink.MAVLink_set_actuator_control_target_message
 
@@ -207,14 +206,9 @@ def _vehicle(cfg: Config, plant: Plant, link: _Wire, lockstep: bool) -> PlantVeh
     ):
         if hz > 0.0:
             v.on_message(link.interval(mid, hz), plant.t_s)
-    # Nobody reads these here, and they draw no noise: off, so the run costs less. ATTITUDE
-    # draws none either when its period is a whole number of ATTITUDE_QUATERNION's (it then
-    # goes out on the same steps, with the same sample).
-    off = [mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET, mavlink.MAVLINK_MSG_ID_SIM_STATE]
-    att, att_q = v.interval_us(_ATT), v.interval_us(_ATT_Q)
-    if att > 0 and att_q > 0 and att % att_q == 0:
-        off.append(_ATT)
-    for mid in off:
+    # Nobody reads these here, and they draw no noise: off, so the run costs less. (ATTITUDE
+    # stays: on a step without ATTITUDE_QUATERNION it draws a sample, as the SITL's does.)
+    for mid in (mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET, mavlink.MAVLINK_MSG_ID_SIM_STATE):
         v.set_interval(mid, -1, plant.t_s)
     return v
 

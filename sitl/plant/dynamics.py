@@ -130,7 +130,8 @@ def kernel() -> Rk4:
     """:func:`rk4` compiled by numba, else :func:`rk4` itself (numba missing, or
     ``QST_MAV_JIT=0``). The same bits either way: numba compiles without fast-math, so every
     product, sum, quotient and the square root are the IEEE operations Python performs, in
-    the same order, none fused (``tests/test_plant.py`` checks both against each other). The
+    the same order, none fused (``tests/test_plant.py`` checks both against each other); only
+    a NaN's sign and payload may differ, once the state has already blown up. The
     Python RK4 was a seventh of the in-process loop's time; compiled it costs a fifth of that
     (0.7 against 3.5 us). Cached on disk (``cache=True``): a later process loads it instead of
     compiling (numba's import and the load, about 0.6 s)."""

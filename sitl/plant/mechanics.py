@@ -27,8 +27,9 @@ class HardStops:
         self.pitch_rad = pitch_rad
         self.active = roll_rad is not None or pitch_rad is not None
         self._sin_pitch = math.sin(pitch_rad) if pitch_rad is not None else 2.0
-        # |roll| < limit for sure when |a| < tan(limit) b, b > 0 (roll = atan2(a, b)), with a
-        # margin far above atan2's and tan's rounding: most steps skip the atan2. -1: never.
+        # |roll| < limit for sure when b > 0 and |a| < tan(limit) b (roll = atan2(a, b)), with
+        # a margin far above atan2's and tan's rounding: most steps skip the atan2. A limit
+        # of 90 deg or more has no such test (-1: never true for b > 0).
         self._tan_roll = (
             math.tan(roll_rad) * (1.0 - 1e-6)
             if roll_rad is not None and 0.0 < roll_rad < 0.5 * math.pi
@@ -45,7 +46,7 @@ class HardStops:
         need = abs(sinp) > self._sin_pitch
         if not need and lim_r is not None:
             a, b = 2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy)
-            if not abs(a) < self._tan_roll * b:  # else inside: no atan2
+            if not (b > 0.0 and abs(a) < self._tan_roll * b):  # else inside: no atan2
                 need = abs(math.atan2(a, b)) > lim_r
         if not need:
             self.contact = (0, 0)
