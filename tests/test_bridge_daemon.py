@@ -8,6 +8,7 @@ import json
 import math
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -97,20 +98,44 @@ def _daemon(conn: str, cfg: Path, tmp: Path, duration: float | None) -> subproce
     )
 
 
+class _Lines:
+    """A process's merged output, read on a thread; ``armed`` set at the daemon's "vehicle
+    armed" line."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
+        self.text: list[str] = []
+        self.armed = threading.Event()
+        self.reader = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self.reader.start()
+
+    def _read(self, proc: subprocess.Popen[str]) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            self.text.append(line)
+            if "vehicle armed" in line:
+                self.armed.set()
+
+
 @pytest.mark.slow
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(90)
 def test_daemon_stabilises_the_rig_at_921600_with_line_noise_then_is_killed(tmp_path):
     log = tmp_path / "truth.csv"
     args = ["--initial-attitude", Q0, "--log", str(log)]
     with SimBridgePty(CONFIG, 921600, noise=3e-4, seed=11, bridge_args=args) as bridge:
         proc = _daemon(bridge.connection_string, CONFIG, tmp_path, None)
+        lines = _Lines(proc)
         try:
-            # The daemon runs until it is killed: no zero command, no goodbye.
+            # The flight is timed from the daemon's "vehicle armed" (its start-up takes 2 s
+            # on an idle machine, more on a loaded one); then it runs until it is killed: no
+            # zero command, no goodbye.
+            assert lines.armed.wait(30.0), "".join(lines.text)[-2000:]
             with pytest.raises(subprocess.TimeoutExpired):
-                proc.wait(FLIGHT_S + 2.0)  # about 2 s of start-up, then the flight
+                proc.wait(FLIGHT_S + 0.5)
         finally:
             proc.kill()
-            out = proc.communicate(timeout=10)[0]
+            proc.wait(10)
+        lines.reader.join(10)
+        out = "".join(lines.text)
         wd = bridge.wait_for_line("watchdog", 2.0)
         assert wd is not None, out[-2000:]
     d = _truth(log)
