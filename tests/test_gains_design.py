@@ -111,10 +111,11 @@ def test_k4_keeps_the_phase_margin_with_the_design_delay() -> None:
     delay = design.LINK_DELAY_S + 0.002
     for lam, k3, k4 in zip(d.lambda_, d.k3, d.k4, strict=True):
         assert design.phase_margin_deg(lam, k3, k4, lag, delay) >= design.PM_MIN_DEG - 1e-6
-        # the largest such k4: a little more loses the margin (or hits the damping cap)
-        cap = (k3 / (2 * design.ZETA_MIN)) ** 2
-        if k4 < cap * 0.999:
-            assert design.phase_margin_deg(lam, k3, 1.05 * k4, lag, delay) < design.PM_MIN_DEG
+    # on the lightest axis the largest such k4: a little more loses the margin (or hits the
+    # damping cap)
+    lam, k3, k4 = d.lambda_[0], d.k3[0], d.k4[0]
+    if k4 < (k3 / (2 * design.ZETA_MIN)) ** 2 * 0.999:
+        assert design.phase_margin_deg(lam, k3, 1.05 * k4, lag, delay) < design.PM_MIN_DEG
     # no delay to keep a margin with: k4 is larger
     quick = design.design(
         RIG.plant.inertia_kg_m2,
@@ -168,3 +169,23 @@ def test_settling_model_decreases_with_lambda_to_the_authority_bound() -> None:
     ts = [design.settling(lam, a, th, eps) for lam in (1.0, 2.0, 4.0, top)]
     assert all(x > y for x, y in itertools.pairwise(ts))
     assert math.isfinite(top) and top < design.LAMBDA_MAX
+
+
+def test_k3_is_lambda_and_the_integral_torque_is_the_same_on_every_axis() -> None:
+    """k3 = lambda everywhere (the s-loop twice as fast as the surface, also on the heavy yaw);
+    J k4 equal on every axis, so the heavier axis gets the smaller k4."""
+    inertia = RIG.plant.inertia_kg_m2
+    d = design.design(
+        inertia,
+        RIG.torque_limits_nm(),
+        RIG.experiment.initial_attitude,
+        1.0,
+        0.0,
+        period_s=0.004,
+        lag_s=RIG.actuators.time_constant_s,
+    )
+    assert d.k3 == d.lambda_
+    torque = [j * k for j, k in zip(inertia, d.k4, strict=True)]
+    assert torque[0] > 0.0
+    assert max(torque) == pytest.approx(min(torque), rel=1e-12)
+    assert d.k4[2] < d.k4[0]  # the rig's yaw: twice the inertia

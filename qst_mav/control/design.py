@@ -36,15 +36,20 @@ D down to ``theta_lin = 4 D / lambda^2`` and then decays as exp(-lambda t / 2)
 even lambda = LAMBDA_MAX misses is refused. The other rules are the same.
 
 **k3, k4: the linear terms** (generalized super-twisting, Moreno and Osorio 2012) carry the
-loop near s = 0, where they act as a PI on s: ``s' = -k3 s - k4 int s``. k3 = lambda (the
-s-loop decays at least as fast as the error on the surface), scaled on an axis with a larger
-inertia by ``J_min / J`` so that the torque noise ``J k3 sigma_s`` is the same on every axis
-(the rig's yaw, twice the inertia, gets half). k4 is the integral that absorbs a disturbance
-(the larger, the smaller a pulse's peak) and costs phase: it is the *largest* k4 (up to
-``(k3 / (2 ZETA_MIN))^2``) that keeps the phase margin of the linear loop at least
-``PM_MIN_DEG`` with the link's round-trip delay tau (``link_delay_s``, default 30 ms: 15 ms
-each way), the motor lag T_m and the zero-order hold h / 2. The loop, per axis, small
-angles (theta'' = u, e_q = theta / 2, the eq 23 feed-forward's -lambda/2 omega included)::
+loop near s = 0, where they act as a PI on s: ``s' = -k3 s - k4 int s``. k3 = lambda on every
+axis: the s-loop decays at k3, twice as fast as the error on the surface (lambda / 2), so the
+two loops stay apart. k4 is the integral that absorbs a disturbance (the larger, the smaller a
+pulse's peak) and costs phase: on the lightest axis it is the *largest* k4 (up to ``(k3 / (2
+ZETA_MIN))^2``) that keeps the phase margin of the linear loop at least ``PM_MIN_DEG`` with the
+link's round-trip delay tau (``link_delay_s``, default 30 ms: 15 ms each way), the motor lag
+T_m and the zero-order hold h / 2; an axis with a larger inertia gets it scaled by ``J_min /
+J``, so that the integral's torque ``J k4 int s`` is the same on every axis (the rig's yaw, twice
+the inertia and a sixth of the acceleration authority, gets half, and keeps more margin). An
+earlier rule scaled k3 by ``J_min / J`` instead: the yaw's s-loop then decayed at lambda / 2,
+as fast as its surface, and on the rig model (4 seeds, the comparison's rig scenarios) the yaw
+set the settling time (1.21 s at +30 % inertia, against 0.82 s with this rule; docs/COMPARISON.md).
+The loop, per axis, small angles (theta'' = u, e_q = theta / 2, the eq 23 feed-forward's
+-lambda/2 omega included)::
 
     L(p) = [(lambda/2 + k3) p + k3 lambda/2 + k4 + k4 lambda / (2 p)] / p^2
            * exp(-p (tau + h/2)) / (1 + p T_m)
@@ -57,7 +62,7 @@ closed-loop runs are the check.)
 **k1: against the noise, then for the delay margin.** The rate estimate's noise
 (``RATE_NOISE_RAD_S`` = 0.009 rad/s RMS, measured: docs/EXPERIMENTS.md) is the floor of |s| at
 rest; the k1 |s|^(1/2) term's local gain there is k1 / (2 sigma^(1/2)). k1 = 2 lambda
-sigma^(1/2) makes it equal to lambda (to k3 on roll and pitch): the finite-time term adds no
+sigma^(1/2) makes it equal to lambda (to k3): the finite-time term adds no
 more noise than the linear one. That is the cap. At rest the term is not small next to k3: its
 describing function at an amplitude A of s is ``N(A) = c k1 / A^(1/2)``, with
 ``c = (4 / pi) int_0^(pi/2) sin^(3/2) = 1.113`` (``DF_SQRT``), a gain on s beside k3. So L(p)
@@ -66,7 +71,8 @@ at rest has k3 + N(sigma) where the design of k4 had k3, and with the cap on the
 15 ms delay scenario holds a small limit cycle (0.13 deg). k1 is therefore the one that
 gives L(p) with k3 + N(sigma) its *largest* phase margin (a little of N adds lead through the
 (lambda/2 + k3) p term, more adds crossover frequency the delay eats), when that is below the
-cap: on the rig 0.52 (roll, pitch) and 0.68 (yaw), margin 15 and 24 deg. A slow design
+cap: on the rig 0.52 (roll, pitch) and 0.19 (yaw, whose smaller k4 leaves more margin),
+margin 15 and 27 deg. A slow design
 (lambda 3.3 for 2.5 s) or a short delay keeps the cap: the rule only takes gain away where
 the delay cannot carry it. (Measured before the rule, 2 seeds over every scenario,
 k1 = 0.47 on all axes: 15 ms delay 0.127 -> 0.044 deg, tracking and free-body torque
@@ -324,8 +330,9 @@ def _gains(
     lam: float, inertia: Sequence[float], bound: float, lag_s: float, delay_s: float
 ) -> _Gains:
     j_min = min(inertia)
-    k3 = [lam * j_min / j for j in inertia]
-    k4 = [largest_k4(lam, k, lag_s, delay_s) for k in k3]
+    k3 = [lam, lam, lam]
+    k4_light = largest_k4(lam, lam, lag_s, delay_s)
+    k4 = [k4_light * j_min / j for j in inertia]
     cap = 2.0 * lam * math.sqrt(RATE_NOISE_RAD_S)
     k1 = [k1_for_margin(lam, a, b, lag_s, delay_s, cap) for a, b in zip(k3, k4, strict=True)]
     k2 = [max(K2_MARGIN * (3.0 * bound + 2.0 * bound * bound / (k * k)), 1e-3) for k in k1]

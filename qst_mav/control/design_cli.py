@@ -79,12 +79,13 @@ def header(
             "# Rules (pydoc qst_mav.control.design): lambda the smallest that settles (2 %) in "
             "S from",
             *_lambda_rule(d, beta),
-            "# k3 = lambda J_min / J; k4 the largest (up to (k3 / (2 "
+            "# k3 = lambda; k4 the largest (up to (k3 / (2 "
             f"{design.ZETA_MIN}))^2) keeping a {design.PM_MIN_DEG:g} deg phase margin",
-            f"# with a {link_delay_s * 1e3:g} ms round trip, the motor lag and h / 2; "
-            "k1 the one whose describing-function",
-            f"# gain at the rate noise ({design.RATE_NOISE_RAD_S} rad/s) added to k3 gives "
-            "that loop its largest margin,",
+            f"# with a {link_delay_s * 1e3:g} ms round trip, the motor lag and h / 2 on the "
+            "lightest axis, times J_min / J;",
+            "# k1 the one whose describing-function gain at the rate noise "
+            f"({design.RATE_NOISE_RAD_S} rad/s) added to k3",
+            "# gives that loop its largest margin,",
             f"# at most 2 lambda sqrt({design.RATE_NOISE_RAD_S}); "
             f"k2 = {design.K2_MARGIN} (3 L + 2 L^2 / k1^2), eq 38-39 exact;",
             f"# perturbation_filter_s = T_m + h / 2 = {d.perturbation_filter_s * 1e3:.3g} ms "
