@@ -333,6 +333,11 @@ class ControllerConfig:
         doc="linear s = e_w + lambda e_q (eq 17) or limited: slope lambda near 0, the braking "
         "curve of surface_accel_fraction of the authority far away (multiplicative only)",
     )
+    decoupled: bool = opt(
+        False,
+        doc="apply the law to sigma = (I + [e_q x] / eta) s, which decouples the axes' error "
+        "kinematics off the surface (multiplicative only; not in the paper)",
+    )
     surface_accel_fraction: float = opt(
         0.5,
         lo=0.0,
@@ -806,6 +811,8 @@ def _post_checks(cfg: Config, path: str) -> Config:
         raise _fail(path, "controller.k3", 'k3 and k4 need discretization = "proper"')
     if c.discretization != "proper" and c.perturbation_filter_s > 0.0:
         raise _fail(path, "controller.perturbation_filter_s", 'it needs discretization = "proper"')
+    if c.decoupled and c.error != "multiplicative":
+        raise _fail(path, "controller.decoupled", 'it needs error = "multiplicative"')
     if c.surface == "limited" and c.error != "multiplicative":
         raise _fail(
             path, "controller.surface", 'surface = "limited" needs error = "multiplicative"'

@@ -165,6 +165,17 @@ GRID_GAINS = dict(lambda_=(3.0, 3.0, 3.0), k1=(30.0, 30.0, 30.0), k2=(20.0, 20.0
 def test_grid_converges_with_random_sign_flips(disc):
     """64 start/goal pairs incl. 179 deg errors; measured q's sign flipped at random each step;
     control at 500 Hz (plant 1 kHz) to keep the test within its time budget."""
+    _fly_grid(disc)
+
+
+@pytest.mark.slow
+@every_disc
+def test_grid_converges_decoupled(disc):
+    """The same grid with decoupled sliding (sigma = M s; eta floored near 180 deg)."""
+    _fly_grid(disc, decoupled=True)
+
+
+def _fly_grid(disc, **kw):
     starts, goals = _grid()
     rng = np.random.default_rng(7)
     worst = 0.0
@@ -173,7 +184,7 @@ def test_grid_converges_with_random_sign_flips(disc):
         for qd in goals:
             e0 = math.degrees(quat.angle_between(q0, qd))
             n_179 += e0 > 178.9
-            ctrl = make(discretization=disc, **GRID_GAINS)
+            ctrl = make(discretization=disc, **GRID_GAINS, **kw)
             t, _, tau, sts = simulate(ctrl, q0, Hold(qd), 10.0, every=2, rng=rng)
             err = np.array([s.error_deg for s in sts])
             assert np.all(np.isfinite(tau)) and np.all(np.isfinite(err))

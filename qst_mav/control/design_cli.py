@@ -3,7 +3,9 @@
 Runs :func:`qst_mav.control.design.design` on CONFIG's rig (inertia, torque authority, start
 attitude) and prints, or writes to FILE, CONFIG with the designed ``[controller]`` gains, the
 proper discretization and ``perturbation_bound = L``, under a header that says it was made
-by the designer, from what, and what it predicts. A target the authority cannot meet is a
+by the designer, from what, and what it predicts. It also sets the multiplicative error with
+decoupled sliding (:mod:`qst_mav.control.supertwisting`), which the designed gains are
+measured with (docs/COMPARISON.md). A target the authority cannot meet is a
 one-line error (exit 2).
 """
 
@@ -32,6 +34,8 @@ def changes_of(d: design.Design, bound: float, beta: float | None = None) -> dic
         **surface,
         "controller.kind": "sta",
         "controller.discretization": "proper",
+        "controller.error": "multiplicative",
+        "controller.decoupled": True,
         "controller.anti_windup": True,
         "controller.lambda": _r(d.lambda_),
         "controller.k1": _r(d.k1),
@@ -89,7 +93,10 @@ def header(
             f"# at most 2 lambda sqrt({design.RATE_NOISE_RAD_S}); "
             f"k2 = {design.K2_MARGIN} (3 L + 2 L^2 / k1^2), eq 38-39 exact;",
             f"# perturbation_filter_s = T_m + h / 2 = {d.perturbation_filter_s * 1e3:.3g} ms "
-            "(eq P3f).",
+            "(eq P3f);",
+            "# decoupled sliding, sigma = (I + [e_q x] / eta) s: the axes' error kinematics "
+            "decoupled off",
+            "# the surface (pydoc qst_mav.control.supertwisting).",
             f"# Predicted settling per axis (roll, pitch, yaw): {pred} s.",
             "",
         ]

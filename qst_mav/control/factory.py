@@ -39,6 +39,7 @@ def _sta(cfg: Config) -> AttitudeController:
         perturbation_filter_s=c.perturbation_filter_s,
         surface=c.surface,
         surface_accel_fraction=c.surface_accel_fraction,
+        decoupled=c.decoupled,
     )
 
 

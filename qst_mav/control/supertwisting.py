@@ -56,6 +56,30 @@ in the e_q coordinate. Eq 23's feed-forward then carries ``phi'(e_q) e_q'`` in p
 ``lambda e_q'``, ``phi'(e) = 2 D / |phi(e)|`` on the curve. So lambda sets only the final
 approach (exp(-lambda t / 2)) and the rest noise, no longer the authority far away.
 
+Decoupled sliding (``decoupled``, multiplicative error only; not in the paper). Eq 17 puts
+one sliding variable on each axis, but the error kinematics couple them off the surface: with
+``e_w = s - Lambda e_q`` and one lambda,
+
+    e_q' = 1/2 (eta I + [e_q x]) s - 1/2 lambda eta e_q
+
+(the ``e_q x Lambda e_q`` term vanishes), so an axis on its own surface (s_i = 0) is still
+driven by ``1/2 (e_q x s)_i`` while another axis is off its surface, as the rig's yaw is while
+it reaches at its limit: on the rig model the roll, started 6 deg off, ran 0.3-0.5 deg past zero
+while pitch and yaw came in from 17 deg (the comparison's overshoot rows). With ``decoupled``
+the law is applied per axis to::
+
+    sigma = M s,   M = I + [a x],   a = e_q / eta
+
+so that ``e_q' = 1/2 eta sigma - 1/2 lambda eta e_q``: each axis on sigma_i = 0 decays at lambda
+eta / 2 whatever the others do. sigma = 0 exactly where s = 0 (det M = 1 + |a|^2), so the
+surface and its convergence are eq 17's; only the reaching differs. ``sigma' = M s' + a' x s``,
+so z is computed for sigma (its bounds shifted by ``a' x s``) and mapped back, ``z_s = M^-1 (z -
+a' x s)`` with ``M^-1 = (I - [a x] + a a^T) / (1 + |a|^2)``, then clipped to the axis limits; the
+proper step's perturbation estimate is fed the sigma-rate of what was applied. eta is floored at
+``ETA_MIN`` (0.5: errors up to 120 deg exact, beyond it a is capped at 2 |e_q|), so M stays
+bounded near the 180 deg error. With unequal lambdas or the limited surface the term of
+``e_q x phi(e_q)`` remains and the decoupling is only of the s part.
+
 Saturation: per-axis torque limits (``cfg.torque_limits_nm()``). z is limited to what the
 limits leave after the feed-forward, so the command never exceeds them; the integral term is
 kept from winding up (anti-windup, :mod:`qst_mav.control.sta`): ``|nu| <= tau_max / J``, and
@@ -92,6 +116,7 @@ __all__ = [
     "Bool3",
     "ControlStatus",
     "SuperTwistingController",
+    "decoupling",
     "limited_terms",
     "surface_limited",
 ]
@@ -100,6 +125,7 @@ RAD2DEG = 180.0 / math.pi
 ERRORS = ("multiplicative", "paper")
 DISCRETIZATIONS = ("implicit", "explicit", "proper")
 SURFACES = ("linear", "limited")
+ETA_MIN = 0.5  # decoupled sliding: the floor on eta (module docstring)
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
 # (s0, s1, s2, a_ff x, y, z): the sliding variable (eq 17) and the feed-forward (eq 23)
 Terms = tuple[float, float, float, float, float, float]
@@ -225,6 +251,7 @@ class SuperTwistingController:
         perturbation_filter_s: float = 0.0,
         surface: str = "linear",
         surface_accel_fraction: float = 0.5,
+        decoupled: bool = False,
     ) -> None:
         if error not in ERRORS:
             raise ValueError(f"error formulation {error!r} is not one of {', '.join(ERRORS)}")
@@ -246,6 +273,9 @@ class SuperTwistingController:
         self._step = sta.implicit_step if discretization == "implicit" else sta.explicit_step
         self._terms = multiplicative_terms if error == "multiplicative" else paper_terms
         self._set_surface(surface, surface_accel_fraction)
+        if decoupled and error != "multiplicative":
+            raise ValueError("decoupled sliding needs the multiplicative error")
+        self.decoupled = decoupled
         self._corrective = (
             self._corrective_proper if discretization == "proper" else self._corrective_classic
         )
@@ -356,6 +386,35 @@ class SuperTwistingController:
         self._z_prev = [z0, z1, z2]
         return z0, z1, z2, sat0, sat1, sat2
 
+    def _decoupled(
+        self, q: Quat, w: Vec3, ref: RefSample, s: Vec3, h: float, b: tuple[float, ...]
+    ) -> tuple[float, float, float, float, float, float, bool, bool, bool]:
+        """The corrective step on sigma = M s (module docstring, "Decoupled sliding"): returns
+        (sigma, z in s coordinates within the bounds b, saturated flags)."""
+        (ax, ay, az), (mx, my, mz) = decoupling(q, w, ref, s)
+        s0, s1, s2 = s
+        g0 = s0 + (ay * s2 - az * s1)
+        g1 = s1 + (az * s0 - ax * s2)
+        g2 = s2 + (ax * s1 - ay * s0)
+        shifted = (b[0] + mx, b[1] + mx, b[2] + my, b[3] + my, b[4] + mz, b[5] + mz)
+        z0, z1, z2, sat0, sat1, sat2 = self._corrective(g0, g1, g2, h, shifted)
+        # z_s = M^-1 (z - a' x s), then the axis limits
+        r0, r1, r2 = z0 - mx, z1 - my, z2 - mz
+        ar = ax * r0 + ay * r1 + az * r2
+        inv = 1.0 / (1.0 + ax * ax + ay * ay + az * az)
+        u0 = _box((r0 - (ay * r2 - az * r1) + ax * ar) * inv, b[0], b[1])
+        u1 = _box((r1 - (az * r0 - ax * r2) + ay * ar) * inv, b[2], b[3])
+        u2 = _box((r2 - (ax * r1 - ay * r0) + az * ar) * inv, b[4], b[5])
+        # the sigma-rate of what is applied, for the proper step's perturbation estimate
+        self._z_prev = [
+            u0 + (ay * u2 - az * u1) + mx,
+            u1 + (az * u0 - ax * u2) + my,
+            u2 + (ax * u1 - ay * u0) + mz,
+        ]
+        return (g0, g1, g2, u0, u1, u2,
+                sat0 or u0 in (b[0], b[1]), sat1 or u1 in (b[2], b[3]),
+                sat2 or u2 in (b[4], b[5]))  # fmt: skip
+
     def update(
         self, q: Quat, omega_rad_s: Vec3, ref: RefSample, dt_s: float
     ) -> tuple[Vec3, ControlStatus]:
@@ -378,11 +437,14 @@ class SuperTwistingController:
         fz = (wx * hy - wy * hx) + jz * az
         tlx, tly, tlz = self.torque_limit_nm
         # z limited to what the torque limits leave after the feed-forward f
-        z0, z1, z2, sat0, sat1, sat2 = self._corrective(
-            s0, s1, s2, dt_s,
-            ((-tlx - fx) / jx, (tlx - fx) / jx, (-tly - fy) / jy, (tly - fy) / jy,
-             (-tlz - fz) / jz, (tlz - fz) / jz),
-        )  # fmt: skip
+        bounds = ((-tlx - fx) / jx, (tlx - fx) / jx, (-tly - fy) / jy, (tly - fy) / jy,
+                  (-tlz - fz) / jz, (tlz - fz) / jz)  # fmt: skip
+        if self.decoupled:
+            s0, s1, s2, z0, z1, z2, sat0, sat1, sat2 = self._decoupled(
+                qn, omega_rad_s, ref, (s0, s1, s2), dt_s, bounds
+            )
+        else:
+            z0, z1, z2, sat0, sat1, sat2 = self._corrective(s0, s1, s2, dt_s, bounds)
         nu = self._nu
         tau = (
             _clip(fx + jx * z0, tlx),
@@ -397,6 +459,39 @@ class SuperTwistingController:
             _angle_deg(qn, ref.q_d),
         )
         return tau, status
+
+
+def decoupling(q: Quat, w: Vec3, ref: RefSample, s: Vec3) -> tuple[Vec3, Vec3]:
+    """``(a, a' x s)`` of the decoupled sliding variable sigma = s + a x s, a = e_q / eta
+    (module docstring), eta floored at ETA_MIN; q unit."""
+    qw, qx, qy, qz = q
+    dw, dx, dy, dz = ref.q_d
+    eta = dw * qw + dx * qx + dy * qy + dz * qz  # q_e = conj(q_d) q, as multiplicative_terms
+    ex = dw * qx - dx * qw - dy * qz + dz * qy
+    ey = dw * qy + dx * qz - dy * qw - dz * qx
+    ez = dw * qz - dx * qy + dy * qx - dz * qw
+    if eta < 0.0:
+        eta, ex, ey, ez = -eta, -ex, -ey, -ez
+    od = ref.omega_d_rad_s
+    rx, ry, rz = _rotate_inv(eta, ex, ey, ez, od[0], od[1], od[2])
+    vx, vy, vz = w[0] - rx, w[1] - ry, w[2] - rz  # e_w
+    # e_q' = 1/2 (eta e_w + e_q x e_w), eta' = -1/2 e_q . e_w
+    dx = 0.5 * (eta * vx + (ey * vz - ez * vy))
+    dy = 0.5 * (eta * vy + (ez * vx - ex * vz))
+    dz = 0.5 * (eta * vz + (ex * vy - ey * vx))
+    if eta >= ETA_MIN:
+        k, c = 1.0 / eta, 0.5 * (ex * vx + ey * vy + ez * vz) / (eta * eta)
+    else:  # a = e_q / ETA_MIN, so a' = e_q' / ETA_MIN
+        k, c = 1.0 / ETA_MIN, 0.0
+    ax, ay, az = ex * k, ey * k, ez * k
+    # a' = e_q' / eta - e_q eta' / eta^2
+    px, py, pz = dx * k + ex * c, dy * k + ey * c, dz * k + ez * c
+    s0, s1, s2 = s
+    return (ax, ay, az), (py * s2 - pz * s1, pz * s0 - px * s2, px * s1 - py * s0)
+
+
+def _box(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
 
 
 def _clip(x: float, lim: float) -> float:
