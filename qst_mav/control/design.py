@@ -334,7 +334,11 @@ def _gains(
     k4_light = largest_k4(lam, lam, lag_s, delay_s)
     k4 = [k4_light * j_min / j for j in inertia]
     cap = 2.0 * lam * math.sqrt(RATE_NOISE_RAD_S)
-    k1 = [k1_for_margin(lam, a, b, lag_s, delay_s, cap) for a, b in zip(k3, k4, strict=True)]
+    # floored like k2: the config needs k1 > 0, and 1e-3 is nothing beside k3 at the noise
+    k1 = [
+        max(k1_for_margin(lam, a, b, lag_s, delay_s, cap), 1e-3)
+        for a, b in zip(k3, k4, strict=True)
+    ]
     k2 = [max(K2_MARGIN * (3.0 * bound + 2.0 * bound * bound / (k * k)), 1e-3) for k in k1]
     return _Gains(lam, _v(k1), _v(k2), _v(k3), _v(k4))
 
