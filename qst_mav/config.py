@@ -813,6 +813,10 @@ def _post_checks(cfg: Config, path: str) -> Config:
         raise _fail(path, "controller.perturbation_filter_s", 'it needs discretization = "proper"')
     if c.decoupled and c.error != "multiplicative":
         raise _fail(path, "controller.decoupled", 'it needs error = "multiplicative"')
+    if c.decoupled and c.discretization == "explicit":
+        raise _fail(
+            path, "controller.decoupled", 'it needs discretization = "implicit" or "proper"'
+        )
     if c.surface == "limited" and c.error != "multiplicative":
         raise _fail(
             path, "controller.surface", 'surface = "limited" needs error = "multiplicative"'

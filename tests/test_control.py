@@ -169,7 +169,7 @@ def test_grid_converges_with_random_sign_flips(disc):
 
 
 @pytest.mark.slow
-@every_disc
+@pytest.mark.parametrize("disc", ["implicit", "proper"])
 def test_grid_converges_decoupled(disc):
     """The same grid with decoupled sliding (sigma = M s; eta floored near 180 deg)."""
     _fly_grid(disc, decoupled=True)
@@ -196,27 +196,34 @@ def _fly_grid(disc, **kw):
     assert n_179 >= 8
 
 
-def _rig_ctrl(disc="implicit", anti_windup=True):
+def _rig_ctrl(disc="implicit", anti_windup=True, decoupled=False):
     return SuperTwistingController(
         J_RIG,
         **PAPER_GAINS,
         torque_limit_nm=RIG_LIMITS,
         discretization=disc,
         anti_windup=anti_windup,
+        decoupled=decoupled,
     )
 
 
 @every_disc
-def test_saturation_limits_and_anti_windup(disc):
+@pytest.mark.parametrize("decoupled", [False, True])
+def test_saturation_limits_and_anti_windup(disc, decoupled):
     """Held at 30 deg roll and 20 deg pitch for 5 s (as against the rig's stops), then let go.
 
     Bound: with anti-windup the overshoot past the goal stays below 1 deg on each axis and the
     integral term within tau_max / J; without it the wound-up integral (k2 x 5 s = 200 rad/s^2)
-    overshoots by more than 10 deg."""
+    overshoots by more than 10 deg. The same with decoupled sliding (a held axis's step is given
+    the sigma-rate it gets as its limit)."""
+    if decoupled and disc == "explicit":
+        with pytest.raises(ValueError, match="implicit or proper"):
+            _rig_ctrl(disc, True, decoupled)
+        return
     q0 = quat.from_euler(math.radians(30), math.radians(20), 0.0)
     over = {}
     for aw in (True, False):
-        ctrl = _rig_ctrl(disc, aw)
+        ctrl = _rig_ctrl(disc, aw, decoupled)
         t, q, tau, sts = simulate(ctrl, q0, Hold(), 12.0, blocked_until=5.0)
         lim = np.array(RIG_LIMITS)
         assert np.all(np.abs(tau) <= lim + 1e-12)

@@ -146,6 +146,27 @@ def test_an_impossible_target_is_a_one_line_error(capsys: pytest.CaptureFixture[
     assert "needs --settling-s and --disturbance-bound" in capsys.readouterr().err
 
 
+def test_a_delay_the_margin_rules_cannot_carry_is_refused(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A long design delay: no k4 keeps the margin (82 ms), or the margin rule wants k1 -> 0
+    while L > 0 asks eq 38-39 for an unbounded k2 (52 ms). With L = 0 the 52 ms design is
+    fine, k1 floored at K1_MIN."""
+    cfg = str(CONFIGS / "quanser_3dof_tuned.toml")
+    base = ["gains", cfg, "--design", "--settling-s", "0.86"]
+    assert cli.main([*base, "--disturbance-bound", "0", "--link-delay-s", "0.08"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "no integral gain keeps" in err
+    assert cli.main([*base, "--disturbance-bound", "0.5", "--link-delay-s", "0.05"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "k1 -> 0" in err and "--disturbance-bound 0" in err
+    d = design.design(
+        RIG.plant.inertia_kg_m2, RIG.torque_limits_nm(), RIG.experiment.initial_attitude,
+        0.86, 0.0, period_s=0.004, lag_s=RIG.actuators.time_constant_s, link_delay_s=0.05,
+    )  # fmt: skip
+    assert min(d.k1) == design.K1_MIN and max(d.k2) == pytest.approx(1e-3)
+
+
 def test_design_writes_a_loadable_config_that_says_where_it_came_from(tmp_path: Path) -> None:
     out = tmp_path / "designed.toml"
     args = ["gains", str(CONFIGS / "quanser_3dof_tuned.toml"), "--design", "--settling-s", "1.2"]

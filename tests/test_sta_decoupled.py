@@ -12,7 +12,7 @@ from qst_mav import config, configfile, quat
 from qst_mav.compare.metrics import error_rotvec
 from qst_mav.control import SuperTwistingController
 from qst_mav.control import supertwisting as sup
-from qst_mav.control.reference import Hold, RefSample
+from qst_mav.control.reference import Hold, RefSample, Sine
 from qst_mav.errors import QstMavError
 from qst_mav.experiments import inprocess
 
@@ -27,98 +27,159 @@ def _hold(q_d) -> RefSample:
     return Hold(tuple(q_d)).sample(0.0)
 
 
-def _edot(q, w, ref):
-    """e_q' from the kinematics, by a central difference of the error quaternion."""
-    dt = 1e-6
-    a = quat.error(quat.integrate(q, w, dt), ref.q_d)
-    b = quat.error(quat.integrate(q, w, -dt), ref.q_d)
-    return np.array(a[1:]) / (2 * dt) - np.array(b[1:]) / (2 * dt), quat.error(q, ref.q_d)
+SINE = Sine((0.4, 0.3, 0.6), (0.3, 0.2, 0.1), base=quat.from_euler(0.2, -0.1, 1.0))
+DT = 1e-6
+
+
+def _moving(q, w, t):
+    """q after +/- DT at body rate w, and the (moving) reference then."""
+    return [(quat.integrate(q, w, d), SINE.sample(t + d)) for d in (DT, -DT)]
+
+
+def _sigma(s, a):
+    return np.array(s) + np.cross(a, s)
 
 
 @settings(max_examples=200, deadline=None)
-@given(unit, unit, rate, st.floats(0.5, 20.0))
-def test_each_axis_of_sigma_drives_only_its_own_error(q, q_d, w, lam):
-    """e_q' = 1/2 eta sigma - 1/2 lambda eta e_q (one lambda, linear surface, eta >= ETA_MIN):
-    the identity the decoupling rests on (module docstring)."""
-    q, ref = quat.normalize(tuple(q)), _hold(quat.normalize(tuple(q_d)))
+@given(unit, rate, st.floats(0.0, 10.0), st.floats(0.5, 20.0))
+def test_each_axis_of_sigma_drives_only_its_own_error(q, w, t, lam):
+    """e_q' = 1/2 eta sigma - 1/2 lambda eta e_q (one lambda, linear surface, eta >= ETA_MIN),
+    the identity the decoupling rests on (module docstring), checked against a central
+    difference of the error quaternion, the reference moving."""
+    q, w, ref = quat.normalize(tuple(q)), tuple(w), SINE.sample(t)
     e = quat.error(q, ref.q_d)
     if e[0] < sup.ETA_MIN:
         return
-    s0, s1, s2, *_ = sup.multiplicative_terms(q, tuple(w), ref, (lam, lam, lam))
-    (ax, ay, az), _ = sup.decoupling(q, tuple(w), ref, (s0, s1, s2))
-    sigma = np.array([s0 + ay * s2 - az * s1, s1 + az * s0 - ax * s2, s2 + ax * s1 - ay * s0])
-    edot, e = _edot(q, tuple(w), ref)
-    want = 0.5 * e[0] * sigma - 0.5 * lam * e[0] * np.array(e[1:])
+    s = sup.multiplicative_terms(q, w, ref, (lam, lam, lam))[:3]
+    a, _ = sup.decoupling(q, w, ref, s)
+    (qa, ra), (qb, rb) = _moving(q, w, t)
+    edot = (np.array(quat.error(qa, ra.q_d)[1:]) - np.array(quat.error(qb, rb.q_d)[1:])) / (2 * DT)
+    want = 0.5 * e[0] * _sigma(s, a) - 0.5 * lam * e[0] * np.array(e[1:])
     assert edot == pytest.approx(want, abs=1e-6)
 
 
 @settings(max_examples=200, deadline=None)
-@given(unit, unit, rate, rate)
-def test_the_sigma_rate_term_is_the_derivative_of_a(q, q_d, w, s):
+@given(unit, rate, rate, st.floats(0.0, 10.0))
+def test_the_sigma_rate_term_is_the_derivative_of_a(q, w, s, t):
     """``a' x s`` of :func:`decoupling` against a central difference of a = e_q / eta (eta
-    floored at ETA_MIN) along the motion."""
-    q, ref = quat.normalize(tuple(q)), _hold(quat.normalize(tuple(q_d)))
-    dt = 1e-6
+    floored at ETA_MIN) along the motion, the reference moving."""
+    q, w, ref = quat.normalize(tuple(q)), tuple(w), SINE.sample(t)
 
-    def a_of(qq):
-        e = quat.error(qq, ref.q_d)
+    def a_of(qq, rr):
+        e = quat.error(qq, rr.q_d)
         return np.array(e[1:]) / max(e[0], sup.ETA_MIN)
 
     e = quat.error(q, ref.q_d)
     if abs(e[0] - sup.ETA_MIN) < 1e-3 or e[0] < 1e-2:  # the floor's kink; the 180 deg switch
         return
-    adot = (a_of(quat.integrate(q, tuple(w), dt)) - a_of(quat.integrate(q, tuple(w), -dt))) / (
-        2 * dt
-    )
-    _, m = sup.decoupling(q, tuple(w), ref, tuple(s))
+    (qa, ra), (qb, rb) = _moving(q, w, t)
+    adot = (a_of(qa, ra) - a_of(qb, rb)) / (2 * DT)
+    _, m = sup.decoupling(q, w, ref, tuple(s))
     assert np.array(m) == pytest.approx(np.cross(adot, s), abs=2e-6)
 
 
-@pytest.mark.parametrize("disc", ["implicit", "proper"])
-def test_the_applied_z_is_the_sigma_step_mapped_back(disc):
-    """Unsaturated, M z_s + a' x s equals the z the step computed for sigma."""
-    kw = dict(k3=(9.9,) * 3, k4=(150.0,) * 3) if disc == "proper" else {}
-    ctrl = SuperTwistingController(
-        J, (9.9,) * 3, (0.5,) * 3, (1.0,) * 3, discretization=disc, decoupled=True, **kw
-    )
-    seen = []
-    step = ctrl._corrective
+small = st.floats(-2.0, 2.0)
+big = st.floats(-50.0, 50.0)
 
-    def spy(*args):
-        out = step(*args)
-        seen.append(out[:3])
-        return out
 
-    ctrl._corrective = spy
-    q = quat.from_euler(0.3, -0.5, 0.8)
+halves = st.tuples(*[st.floats(0.1, 30.0)] * 3)
+mids = st.tuples(*[st.floats(-10.0, 10.0)] * 3)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.tuples(small, small, small), st.tuples(big, big, big), st.tuples(big, big, big),
+       halves, mids)  # fmt: skip
+def test_the_axes_inside_their_limits_get_exactly_their_sigma_rates(a, z, m, half, mid):
+    """``_to_axes``: u within the bounds; ``(M u + m)_i = z_i`` on every axis not held; a held
+    axis sits on a bound; nothing held when the unlimited solution fits."""
+    b = tuple(x for c, h in zip(mid, half, strict=True) for x in (c - h, c + h))
+    u, held = sup._to_axes(z, a, m, b)
+    got = np.array(u) + np.cross(a, u) + np.array(m)
+    free = np.linalg.solve(np.eye(3) + np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]],
+                                                 [-a[1], a[0], 0]]), np.array(z) - m)  # fmt: skip
+    for i in range(3):
+        lo, hi = b[2 * i], b[2 * i + 1]
+        assert lo <= u[i] <= hi
+        if held[i]:
+            assert u[i] in (lo, hi)
+        else:
+            assert got[i] == pytest.approx(z[i], abs=1e-9 * (1 + abs(z[i]) + np.abs(m).max()))
+    if all(b[2 * i] <= free[i] <= b[2 * i + 1] for i in range(3)):
+        assert not any(held)
+
+
+def _fly_free_body(ctrl, q0, d, t_end, h=0.004, sub=4):
+    """A rigid body (ctrl.inertia) under torque + d, the command held over h, sub Euler steps
+    per h; yields (tau, status, q, omega) per update."""
+    j = ctrl.inertia
+    q, w = q0, (0.0, 0.0, 0.0)
     ref = _hold(quat.IDENTITY)
-    w = (0.2, -0.4, 0.7)
-    _, status = ctrl.update(q, w, ref, 0.004)
-    s = sup.multiplicative_terms(q, w, ref, ctrl.lam)[:3]
-    (ax, ay, az), m = sup.decoupling(q, w, ref, s)
-    u = np.array(status.z)
-    mz = u + np.cross((ax, ay, az), u) + np.array(m)
-    assert mz == pytest.approx(np.array(seen[-1]), rel=1e-12, abs=1e-12)
-    assert status.s == pytest.approx(np.array(s) + np.cross((ax, ay, az), s), abs=1e-12)
+    for _ in range(round(t_end / h)):
+        tau, status = ctrl.update(q, w, ref, h)
+        yield tau, status, q, w
+        for _ in range(sub):
+            g = quat.cross(w, (j[0] * w[0], j[1] * w[1], j[2] * w[2]))
+            w = tuple(w[i] + h / sub * (tau[i] + d[i] - g[i]) / j[i] for i in range(3))
+            q = quat.normalize(quat.integrate(q, w, h / sub))
 
 
-def test_limits_hold_and_decoupled_needs_the_multiplicative_error():
-    lim = (1.12, 1.12, 0.35)
-    ctrl = SuperTwistingController(
-        J, (9.9,) * 3, (0.5,) * 3, (1.0,) * 3, lim, discretization="proper", decoupled=True,
-        k3=(9.9,) * 3, k4=(150.0,) * 3,
-    )  # fmt: skip
-    q = quat.from_euler(0.6, -0.6, 2.5)  # far: every axis asks for more than its limit
-    for _ in range(50):
-        tau, status = ctrl.update(q, (0.0, 0.0, 0.0), _hold(quat.IDENTITY), 0.004)
-        assert all(abs(t) <= m + 1e-12 for t, m in zip(tau, lim, strict=True))
-    assert any(status.saturated)
+LIM = (1.12, 1.12, 0.35)
+GAINS = dict(k3=(9.9,) * 3, k4=(150.0,) * 3)
+
+
+@pytest.mark.parametrize("disc", ["implicit", "proper"])
+def test_an_axis_reported_saturated_is_at_its_limit_and_only_then(disc):
+    """From 100 deg off, the rig's limits: saturated flag <=> torque at the limit, and never
+    beyond it."""
+    k1, k2, kw = (
+        ((0.5,) * 3, (1.0,) * 3, GAINS) if disc == "proper" else ((9.0,) * 3, (40.0,) * 3, {})
+    )
+    ctrl = SuperTwistingController(J, (9.9,) * 3, k1, k2, LIM, discretization=disc,
+                                   decoupled=True, **kw)  # fmt: skip
+    n_sat = 0
+    q0 = quat.from_euler(math.radians(40), math.radians(-30), math.radians(100))
+    for tau, status, _, _ in _fly_free_body(ctrl, q0, (0.0, 0.0, 0.0), 3.0):
+        for i in range(3):
+            at = abs(tau[i]) >= LIM[i] * (1 - 1e-9)
+            assert abs(tau[i]) <= LIM[i] * (1 + 1e-12)
+            assert status.saturated[i] == at, (i, tau, status)
+            n_sat += at
+    assert n_sat > 50
+
+
+def test_the_perturbation_estimate_reads_what_was_applied_while_saturated():
+    """Proper step, a constant disturbance, yaw at its limit for the first half second: p^
+    (P3) tracks the sigma-perturbation M J^-1 d, not the unconstrained step's z."""
+    d = (0.05, -0.04, 0.03)
+    ctrl = SuperTwistingController(J, (9.9,) * 3, (0.5,) * 3, (1.0,) * 3, LIM,
+                                   discretization="proper", decoupled=True, **GAINS)  # fmt: skip
+    q0 = quat.from_euler(math.radians(10), math.radians(-10), math.radians(60))
+    checked = 0
+    for k, (_, status, q, _) in enumerate(_fly_free_body(ctrl, q0, d, 0.6)):
+        e = quat.error(q, quat.IDENTITY)
+        a = np.array(e[1:]) / max(e[0], sup.ETA_MIN)
+        want = np.array(d) / np.array(J)
+        want = want + np.cross(a, want)
+        if k > 10 and status.saturated[2]:
+            assert np.array(ctrl._p) == pytest.approx(want, abs=0.15 * np.abs(want).max())
+            checked += 1
+    assert checked > 20
+
+
+def test_decoupled_needs_the_multiplicative_error_and_no_explicit_step():
     with pytest.raises(ValueError, match="multiplicative"):
         SuperTwistingController(J, (1.0,) * 3, (1.0,) * 3, (1.0,) * 3, error="paper",
                                 decoupled=True)  # fmt: skip
     raw = configfile.read_raw(CONFIGS / "quanser_3dof_tuned.toml")
     bad = configfile.edit(raw, {"controller.error": "paper", "controller.decoupled": True})
     with pytest.raises(QstMavError, match=r"controller\.decoupled"):
+        config.load_dict(bad, "test")
+    with pytest.raises(ValueError, match="implicit or proper"):
+        SuperTwistingController(J, (1.0,) * 3, (1.0,) * 3, (1.0,) * 3,
+                                discretization="explicit", decoupled=True)  # fmt: skip
+    bad = configfile.edit(raw, {"controller.discretization": "explicit",
+                                "controller.decoupled": True})  # fmt: skip
+    with pytest.raises(QstMavError, match=r"controller\.decoupled.*implicit"):
         config.load_dict(bad, "test")
 
 
@@ -140,7 +201,7 @@ def _roll_past_zero_deg(decoupled: bool, lag_s: float) -> float:
 
 @pytest.mark.parametrize("lag_s", [0.0048, 0.0192])
 def test_the_roll_no_longer_runs_past_zero_while_yaw_reaches(lag_s):
-    """Measured: 0.042 / 0.179 deg coupled, 0.002 / 0.009 deg decoupled (the rig's motor lag,
+    """Measured: 0.042 / 0.179 deg coupled, 0.002 / 0.012 deg decoupled (the rig's motor lag,
     and 4x it, as the comparison's motor-lag-4x)."""
     coupled, decoupled = _roll_past_zero_deg(False, lag_s), _roll_past_zero_deg(True, lag_s)
     assert coupled > 0.03

@@ -75,6 +75,20 @@ def _baselines() -> list[tuple[str, Any]]:
     ]
 
 
+def _designed() -> list[tuple[str, Any]]:
+    """The designed rig config's law (proper), with and without the decoupled sliding."""
+    from qst_mav import config, configfile
+    from qst_mav.configfile import shipped_config
+    from qst_mav.control.factory import controller_from_config
+
+    raw = configfile.read_raw(shipped_config("quanser_3dof_designed"))
+    out = []
+    for dec in (False, True):
+        cfg = config.load_dict(configfile.edit(raw, {"controller.decoupled": dec}), "designed")
+        out.append((f"sta designed (rig config, decoupled {dec})", controller_from_config(cfg)))
+    return out
+
+
 def time_updates(number: int) -> list[dict[str, Any]]:
     states = _states(1000)
     rows: list[dict[str, Any]] = []
@@ -101,7 +115,7 @@ def time_updates(number: int) -> list[dict[str, Any]]:
             EulerSuperTwistingController(J_RIG, LAM, K1, K2, torque_limit_nm=RIG_LIMITS),
         )
     )
-    variants += _baselines()
+    variants += _designed() + _baselines()
     for name, ctrl in variants:
 
         def loop(ctrl: Any = ctrl) -> None:

@@ -39,15 +39,16 @@ even lambda = LAMBDA_MAX misses is refused. The other rules are the same.
 loop near s = 0, where they act as a PI on s: ``s' = -k3 s - k4 int s``. k3 = lambda on every
 axis: the s-loop decays at k3, twice as fast as the error on the surface (lambda / 2), so the
 two loops stay apart. k4 is the integral that absorbs a disturbance (the larger, the smaller a
-pulse's peak) and costs phase: on the lightest axis it is the *largest* k4 (up to ``(k3 / (2
-ZETA_MIN))^2``) that keeps the phase margin of the linear loop at least ``PM_MIN_DEG`` with the
-link's round-trip delay tau (``link_delay_s``, default 30 ms: 15 ms each way), the motor lag
-T_m and the zero-order hold h / 2; an axis with a larger inertia gets it scaled by ``J_min /
-J``, so that the integral's torque ``J k4 int s`` is the same on every axis (the rig's yaw, twice
-the inertia and a sixth of the acceleration authority, gets half, and keeps more margin). An
-earlier rule scaled k3 by ``J_min / J`` instead: the yaw's s-loop then decayed at lambda / 2,
-as fast as its surface, and on the rig model (4 seeds, the comparison's rig scenarios) the yaw
-set the settling time (1.21 s at +30 % inertia, against 0.82 s with this rule; docs/COMPARISON.md).
+pulse's peak) and costs phase: it is the *largest* k4 (up to ``(k3 / (2 ZETA_MIN))^2``) that
+keeps the phase margin of the linear loop at least ``PM_MIN_DEG`` with the link's round-trip
+delay tau (``link_delay_s``, default 30 ms: 15 ms each way), the motor lag T_m and the
+zero-order hold h / 2 (a loop in accelerations, the same on every axis), on the lightest axis;
+an axis with a larger inertia gets it scaled by ``J_min / J``, so that the integral's torque
+``J k4 int s`` is the same on every axis (the rig's yaw, twice the inertia and a sixth of the
+acceleration authority, gets half, and keeps more margin). An earlier rule scaled k3 by
+``J_min / J`` instead: the yaw's s-loop then decayed at lambda / 2, as fast as its surface,
+and on the rig model (4 seeds, the comparison's rig scenarios) the yaw set the settling time
+(1.21 s at +30 % inertia, against 0.82 s with this rule; docs/COMPARISON.md).
 The loop, per axis, small angles (theta'' = u, e_q = theta / 2, the eq 23 feed-forward's
 -lambda/2 omega included)::
 
@@ -78,8 +79,15 @@ the delay cannot carry it. (Measured before the rule, 2 seeds over every scenari
 k1 = 0.47 on all axes: 15 ms delay 0.127 -> 0.044 deg, tracking and free-body torque
 variation 192 -> 103 and 144 -> 77 N m, pulses 1.79 -> 2.00 deg: docs/STA_NOISE.md, "k1".)
 
+When no k4 keeps the margin (a long delay for a fast lambda) the target is refused
+(:class:`DesignError`), and so is L > 0 when the margin rule wants no finite-time term (k1 ->
+0), since eq 38-39 then ask for an unbounded k2; with L = 0, k1 is floored at ``K1_MIN``.
+
 **k2: eq 38-39 for L**, in the exact form of :mod:`qst_mav.control.gains`, with a margin:
-``k2 = K2_MARGIN (3 L + 2 L^2 / k1^2)``.
+``k2 = K2_MARGIN (3 L + 2 L^2 / k1^2)``. With the decoupled sliding variable the output sets
+(:mod:`qst_mav.control.supertwisting`), the perturbation the step sees is ``M J^-1 d``: L holds
+for it near the goal (M -> I) and is up to (1 + |a|^2)^(1/2) times larger far from it (sqrt 2
+at 90 deg), where the loop is still reaching.
 
 **T_p: the perturbation estimate's low-pass** (eq P3f of :mod:`qst_mav.control.sta`),
 ``T_p = T_m + h / 2``: the estimate need not be faster than what the actuator can deliver
@@ -111,6 +119,7 @@ ZETA_MIN = 0.25  # the s-loop's least damping: k4 <= (k3 / (2 ZETA_MIN))^2
 PM_MIN_DEG = 10.0  # phase margin of the linear loop kept with the design delay (15: pulses 2.1 deg)
 LINK_DELAY_S = 0.030  # design round trip: 15 ms each way (the comparison's delay scenario)
 K2_MARGIN = 1.25  # k2 over the eq 38-39 edge
+K1_MIN = 1e-3  # k1's floor (with L = 0) where the margin rule wants no finite-time term
 BAND = 0.02  # settling band, fraction of the initial error angle
 LAMBDA_MAX = 1000.0  # the config's upper bound on lambda
 
@@ -331,14 +340,23 @@ def _gains(
 ) -> _Gains:
     j_min = min(inertia)
     k3 = [lam, lam, lam]
-    k4_light = largest_k4(lam, lam, lag_s, delay_s)
+    k4_light = largest_k4(lam, lam, lag_s, delay_s)  # the same loop on every axis (u = theta'')
+    if k4_light <= 0.0:
+        raise DesignError(
+            f"no integral gain keeps a {PM_MIN_DEG:g} deg phase margin with "
+            f"{delay_s * 1e3:.3g} ms of delay at lambda {lam:.3g}: shorten --link-delay-s or "
+            "ask for a slower --settling-s"
+        )
     k4 = [k4_light * j_min / j for j in inertia]
     cap = 2.0 * lam * math.sqrt(RATE_NOISE_RAD_S)
-    # floored like k2: the config needs k1 > 0, and 1e-3 is nothing beside k3 at the noise
-    k1 = [
-        max(k1_for_margin(lam, a, b, lag_s, delay_s, cap), 1e-3)
-        for a, b in zip(k3, k4, strict=True)
-    ]
+    k1 = [k1_for_margin(lam, a, b, lag_s, delay_s, cap) for a, b in zip(k3, k4, strict=True)]
+    if bound > 0.0 and min(k1) < K1_MIN:
+        raise DesignError(
+            f"the delay margin leaves no room for the finite-time term (k1 -> 0) at lambda "
+            f"{lam:.3g} with {delay_s * 1e3:.3g} ms of delay, and eq 38-39 need k1 > 0 for "
+            f"L = {bound:g}: use --disturbance-bound 0 or a shorter --link-delay-s"
+        )
+    k1 = [max(k, K1_MIN) for k in k1]  # the config needs k1 > 0; K1_MIN is nothing beside k3
     k2 = [max(K2_MARGIN * (3.0 * bound + 2.0 * bound * bound / (k * k)), 1e-3) for k in k1]
     return _Gains(lam, _v(k1), _v(k2), _v(k3), _v(k4))
 

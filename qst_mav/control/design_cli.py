@@ -85,8 +85,8 @@ def header(
             *_lambda_rule(d, beta),
             "# k3 = lambda; k4 the largest (up to (k3 / (2 "
             f"{design.ZETA_MIN}))^2) keeping a {design.PM_MIN_DEG:g} deg phase margin",
-            f"# with a {link_delay_s * 1e3:g} ms round trip, the motor lag and h / 2 on the "
-            "lightest axis, times J_min / J;",
+            f"# with a {link_delay_s * 1e3:g} ms round trip, the motor lag and h / 2, "
+            "times J_min / J;",
             "# k1 the one whose describing-function gain at the rate noise "
             f"({design.RATE_NOISE_RAD_S} rad/s) added to k3",
             "# gives that loop its largest margin,",
@@ -96,7 +96,9 @@ def header(
             "(eq P3f);",
             "# decoupled sliding, sigma = (I + [e_q x] / eta) s: the axes' error kinematics "
             "decoupled off",
-            "# the surface (pydoc qst_mav.control.supertwisting).",
+            "# the surface (pydoc qst_mav.control.supertwisting)"
+            + (" in their s part; the limited surface's" if beta else "."),
+            *(["# e_q x phi(e_q) term remains."] if beta else []),
             f"# Predicted settling per axis (roll, pitch, yaw): {pred} s.",
             "",
         ]

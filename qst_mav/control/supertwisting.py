@@ -64,21 +64,34 @@ one sliding variable on each axis, but the error kinematics couple them off the 
 
 (the ``e_q x Lambda e_q`` term vanishes), so an axis on its own surface (s_i = 0) is still
 driven by ``1/2 (e_q x s)_i`` while another axis is off its surface, as the rig's yaw is while
-it reaches at its limit: on the rig model the roll, started 6 deg off, ran 0.3-0.5 deg past zero
-while pitch and yaw came in from 17 deg (the comparison's overshoot rows). With ``decoupled``
-the law is applied per axis to::
+it reaches at its limit: in the comparison's motor-lag-4x run of seed 2 the roll, started 6 deg
+off, ran 0.29 deg past zero while pitch and yaw came in from 17 deg (its overshoot rows). With
+``decoupled`` the law is applied per axis to::
 
     sigma = M s,   M = I + [a x],   a = e_q / eta
 
 so that ``e_q' = 1/2 eta sigma - 1/2 lambda eta e_q``: each axis on sigma_i = 0 decays at lambda
 eta / 2 whatever the others do. sigma = 0 exactly where s = 0 (det M = 1 + |a|^2), so the
 surface and its convergence are eq 17's; only the reaching differs. ``sigma' = M s' + a' x s``,
-so z is computed for sigma (its bounds shifted by ``a' x s``) and mapped back, ``z_s = M^-1 (z -
-a' x s)`` with ``M^-1 = (I - [a x] + a a^T) / (1 + |a|^2)``, then clipped to the axis limits; the
-proper step's perturbation estimate is fed the sigma-rate of what was applied. eta is floored at
-``ETA_MIN`` (0.5: errors up to 120 deg exact, beyond it a is capped at 2 |e_q|), so M stays
-bounded near the 180 deg error. With unequal lambdas or the limited surface the term of
-``e_q x phi(e_q)`` remains and the decoupling is only of the s part.
+so z is computed for sigma without limits and mapped back, ``z_s = M^-1 (z - a' x s)`` with
+``M^-1 = (I - [a x] + a a^T) / (1 + |a|^2)``, within the axis limits: an axis past its limit
+is held there and the other rows of ``M z_s = z - a' x s`` are solved again with it, so the
+axes inside their limits still get exactly their sigma-rates (a yaw at its limit does not drag
+the roll along) and only the held axes, reported saturated, get less. A held axis's step is
+then given the sigma-rate it gets, ``(M z_s + a' x s)_i``, as its limit, so the conditioned
+update (C) and the anti-windup act on what is realizable, and the proper step's perturbation
+estimate reads the sigma-rates that were applied. eta is floored at ``ETA_MIN`` (0.5: errors
+up to 120 deg exact; beyond, a = e_q / ETA_MIN, at most 2 |e_q|, and a' jumps where the floor
+starts), so M stays bounded near the 180 deg error. With unequal lambdas or the limited
+surface the term ``e_q x phi(e_q)`` remains: only the s part is decoupled. Not with the
+explicit step: where it chatters (the paper's k1 on the rig, yaw switching between its limits
+every step) the product ``a' x s`` of two chattering signals has a mean, a bias that held the
+pitch 0.28 deg off in a test where the coupled law holds 0.08; the implicit and proper steps
+do not chatter. The perturbation
+the sigma-step sees is ``M J^-1 d``, up to (1 + |a|^2)^(1/2) times J^-1 d far from the goal
+(sqrt 2 at 90 deg) and J^-1 d near it. Cost, measured by ``qst-mav bench controller`` on its
+closed-loop states (many of them saturated): 9.8 -> 24.8 us per update with the designed rig
+gains, about 5 % of the daemon loop's median cycle.
 
 Saturation: per-axis torque limits (``cfg.torque_limits_nm()``). z is limited to what the
 limits leave after the feed-forward, so the command never exceeds them; the integral term is
@@ -125,6 +138,11 @@ RAD2DEG = 180.0 / math.pi
 ERRORS = ("multiplicative", "paper")
 DISCRETIZATIONS = ("implicit", "explicit", "proper")
 SURFACES = ("linear", "limited")
+INF = math.inf
+EXPLICIT_DECOUPLED = (
+    "decoupled sliding needs the implicit or proper discretization: the explicit step's "
+    "chattering rectifies through a' x s into a bias"
+)
 ETA_MIN = 0.5  # decoupled sliding: the floor on eta (module docstring)
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
 # (s0, s1, s2, a_ff x, y, z): the sliding variable (eq 17) and the feed-forward (eq 23)
@@ -275,6 +293,8 @@ class SuperTwistingController:
         self._set_surface(surface, surface_accel_fraction)
         if decoupled and error != "multiplicative":
             raise ValueError("decoupled sliding needs the multiplicative error")
+        if decoupled and discretization == "explicit":
+            raise ValueError(EXPLICIT_DECOUPLED)
         self.decoupled = decoupled
         self._corrective = (
             self._corrective_proper if discretization == "proper" else self._corrective_classic
@@ -386,34 +406,51 @@ class SuperTwistingController:
         self._z_prev = [z0, z1, z2]
         return z0, z1, z2, sat0, sat1, sat2
 
+    def _sigma_step(
+        self, i: int, g: float, h: float, lo: float, hi: float, p: float
+    ) -> tuple[float, float, bool]:
+        """One axis of the discretization's step on sigma_i = g, z within [lo, hi]; pure (the
+        integral's next value is returned, not stored)."""
+        k1, k2, aw, nm = self.k1[i], self.k2[i], self.anti_windup, self.nu_max[i]
+        if self.discretization == "proper":
+            return sta.proper_step_p(g, self._nu[i], p, k1, k2, h, lo, hi, aw, nm,
+                                     self.k3[i], self.k4[i])  # fmt: skip
+        return self._step(g, self._nu[i], k1, k2, h, lo, hi, aw, nm)
+
     def _decoupled(
         self, q: Quat, w: Vec3, ref: RefSample, s: Vec3, h: float, b: tuple[float, ...]
-    ) -> tuple[float, float, float, float, float, float, bool, bool, bool]:
+    ) -> tuple[Vec3, Vec3, Bool3]:
         """The corrective step on sigma = M s (module docstring, "Decoupled sliding"): returns
-        (sigma, z in s coordinates within the bounds b, saturated flags)."""
-        (ax, ay, az), (mx, my, mz) = decoupling(q, w, ref, s)
-        s0, s1, s2 = s
-        g0 = s0 + (ay * s2 - az * s1)
-        g1 = s1 + (az * s0 - ax * s2)
-        g2 = s2 + (ax * s1 - ay * s0)
-        shifted = (b[0] + mx, b[1] + mx, b[2] + my, b[3] + my, b[4] + mz, b[5] + mz)
-        z0, z1, z2, sat0, sat1, sat2 = self._corrective(g0, g1, g2, h, shifted)
-        # z_s = M^-1 (z - a' x s), then the axis limits
-        r0, r1, r2 = z0 - mx, z1 - my, z2 - mz
-        ar = ax * r0 + ay * r1 + az * r2
-        inv = 1.0 / (1.0 + ax * ax + ay * ay + az * az)
-        u0 = _box((r0 - (ay * r2 - az * r1) + ax * ar) * inv, b[0], b[1])
-        u1 = _box((r1 - (az * r0 - ax * r2) + ay * ar) * inv, b[2], b[3])
-        u2 = _box((r2 - (ax * r1 - ay * r0) + az * ar) * inv, b[4], b[5])
-        # the sigma-rate of what is applied, for the proper step's perturbation estimate
-        self._z_prev = [
-            u0 + (ay * u2 - az * u1) + mx,
-            u1 + (az * u0 - ax * u2) + my,
-            u2 + (ax * u1 - ay * u0) + mz,
-        ]
-        return (g0, g1, g2, u0, u1, u2,
-                sat0 or u0 in (b[0], b[1]), sat1 or u1 in (b[2], b[3]),
-                sat2 or u2 in (b[4], b[5]))  # fmt: skip
+        (sigma, z in s coordinates within the bounds b, the axes at their limits)."""
+        a, m = decoupling(q, w, ref, s)
+        g = _cross_add(s, a, s)
+        proper = self.discretization == "proper"
+        p = self._perturbation(g[0], g[1], g[2], h) if proper else _ZERO3
+        # unconstrained, then mapped back and clipped in the actuators' coordinates
+        step = self._sigma_step
+        steps = (
+            step(0, g[0], h, -INF, INF, p[0]),
+            step(1, g[1], h, -INF, INF, p[1]),
+            step(2, g[2], h, -INF, INF, p[2]),
+        )
+        z: Vec3 = (steps[0][0], steps[1][0], steps[2][0])
+        u, sat = _to_axes(z, a, m, b)
+        if sat[0] or sat[1] or sat[2]:
+            # an axis at its limit gets the sigma-rate it is given, and its step is held to it
+            # (the conditioned update (C) / the anti-windup); the others get what they asked for
+            za = _cross_add(u, a, u, m)
+            z = (za[0] if sat[0] else z[0], za[1] if sat[1] else z[1], za[2] if sat[2] else z[2])
+            steps = (
+                step(0, g[0], h, z[0], z[0], p[0]) if sat[0] else steps[0],
+                step(1, g[1], h, z[1], z[1], p[1]) if sat[1] else steps[1],
+                step(2, g[2], h, z[2], z[2], p[2]) if sat[2] else steps[2],
+            )
+        nu = self._nu
+        nu[0], nu[1], nu[2] = steps[0][1], steps[1][1], steps[2][1]
+        if proper:
+            self._s_prev = [g[0], g[1], g[2]]
+            self._z_prev = [z[0], z[1], z[2]]
+        return g, u, sat
 
     def update(
         self, q: Quat, omega_rad_s: Vec3, ref: RefSample, dt_s: float
@@ -440,7 +477,7 @@ class SuperTwistingController:
         bounds = ((-tlx - fx) / jx, (tlx - fx) / jx, (-tly - fy) / jy, (tly - fy) / jy,
                   (-tlz - fz) / jz, (tlz - fz) / jz)  # fmt: skip
         if self.decoupled:
-            s0, s1, s2, z0, z1, z2, sat0, sat1, sat2 = self._decoupled(
+            (s0, s1, s2), (z0, z1, z2), (sat0, sat1, sat2) = self._decoupled(
                 qn, omega_rad_s, ref, (s0, s1, s2), dt_s, bounds
             )
         else:
@@ -488,6 +525,57 @@ def decoupling(q: Quat, w: Vec3, ref: RefSample, s: Vec3) -> tuple[Vec3, Vec3]:
     px, py, pz = dx * k + ex * c, dy * k + ey * c, dz * k + ez * c
     s0, s1, s2 = s
     return (ax, ay, az), (py * s2 - pz * s1, pz * s0 - px * s2, px * s1 - py * s0)
+
+
+def _cross_add(v: Vec3, a: Vec3, x: Vec3, c: Vec3 = _ZERO3) -> Vec3:
+    """``v + a x x + c``: M x (+ c) with v = x, M = I + [a x]."""
+    return (
+        v[0] + (a[1] * x[2] - a[2] * x[1]) + c[0],
+        v[1] + (a[2] * x[0] - a[0] * x[2]) + c[1],
+        v[2] + (a[0] * x[1] - a[1] * x[0]) + c[2],
+    )
+
+
+def _to_axes(z: Vec3, a: Vec3, m: Vec3, b: tuple[float, ...]) -> tuple[Vec3, Bool3]:
+    """The accelerations u within the bounds b that deliver the sigma-rates z (``M u + m =
+    z``) on every axis whose u is inside its bounds; returns (u, the axes at a bound). An axis
+    past a bound is held there and the others solved again with it (at most three rounds), so
+    an axis at its limit does not take another's sigma-rate with it."""
+    r0, r1, r2 = z[0] - m[0], z[1] - m[1], z[2] - m[2]
+    ax, ay, az = a
+    ar = ax * r0 + ay * r1 + az * r2
+    inv = 1.0 / (1.0 + ax * ax + ay * ay + az * az)
+    u0 = (r0 - (ay * r2 - az * r1) + ax * ar) * inv
+    u1 = (r1 - (az * r0 - ax * r2) + ay * ar) * inv
+    u2 = (r2 - (ax * r1 - ay * r0) + az * ar) * inv
+    if b[0] <= u0 <= b[1] and b[2] <= u1 <= b[3] and b[4] <= u2 <= b[5]:
+        return (u0, u1, u2), (False, False, False)
+    r = (r0, r1, r2)
+    mm = ((1.0, -az, ay), (az, 1.0, -ax), (-ay, ax, 1.0))  # M = I + [a x]
+    u = [u0, u1, u2]
+    held = [False, False, False]
+    for _ in range(3):
+        over = [i for i in range(3) if not held[i] and not b[2 * i] <= u[i] <= b[2 * i + 1]]
+        if not over:
+            break
+        for i in over:
+            held[i], u[i] = True, _box(u[i], b[2 * i], b[2 * i + 1])
+        _solve_free(mm, r, u, held)
+    return (u[0], u[1], u[2]), (held[0], held[1], held[2])
+
+
+def _solve_free(mm: tuple[Vec3, Vec3, Vec3], r: Vec3, u: list[float], held: list[bool]) -> None:
+    """Rows of the free axes of ``M u = r`` solved for their u, the held u fixed (M's 1x1 and
+    2x2 diagonal blocks are 1 and 1 + a_k^2 > 0: always solvable)."""
+    free = [i for i in range(3) if not held[i]]
+    rhs = [r[i] - sum(mm[i][k] * u[k] for k in range(3) if held[k]) for i in free]
+    if len(free) == 1:
+        u[free[0]] = rhs[0] / mm[free[0]][free[0]]
+    elif len(free) == 2:
+        i, j = free
+        det = mm[i][i] * mm[j][j] - mm[i][j] * mm[j][i]
+        u[i] = (rhs[0] * mm[j][j] - mm[i][j] * rhs[1]) / det
+        u[j] = (mm[i][i] * rhs[1] - mm[j][i] * rhs[0]) / det
 
 
 def _box(x: float, lo: float, hi: float) -> float:
