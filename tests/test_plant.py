@@ -403,7 +403,12 @@ def test_encoder_counts_round_trip(yaw, pitch, roll):
     # Yaw comes back within one turn: +4096 counts (+180 deg) may read as -4096, the same
     # angle (the sim rig unwraps turns like a real incremental encoder).
     assert ((c[0] - yaw) % 8192, c[1], c[2]) == (0, pitch, roll)
-    assert quantize_attitude(q, 8192) == pytest.approx(q, abs=1e-12)
+    # the same attitude; at +4096 counts the -4096 reading rebuilds it as -q
+    back = quantize_attitude(q, 8192)
+    sign = 1.0 if sum(a * b for a, b in zip(back, q, strict=True)) >= 0.0 else -1.0
+    assert tuple(sign * v for v in back) == pytest.approx(q, abs=1e-12)
+    if yaw != 4096:
+        assert back == pytest.approx(q, abs=1e-12)
 
 
 @given(
