@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from support import CONFIGS
 
@@ -89,6 +89,8 @@ mids = st.tuples(*[st.floats(-10.0, 10.0)] * 3)
 @settings(max_examples=500, deadline=None)
 @given(st.tuples(small, small, small), st.tuples(big, big, big), st.tuples(big, big, big),
        halves, mids)  # fmt: skip
+@example((1.1459016459606026, 0.0, 0.0), (0.0, 0.0, 0.0), (1.5, 0.0, 0.0), (1.5, 1.0, 1.0),
+         (0.0, 0.0, 0.0))  # a solution exactly on a bound  # fmt: skip
 def test_the_axes_inside_their_limits_get_exactly_their_sigma_rates(a, z, m, half, mid):
     """``_to_axes``: u within the bounds; ``(M u + m)_i = z_i`` on every axis not held; a held
     axis sits on a bound; nothing held when the unlimited solution fits."""
@@ -104,7 +106,8 @@ def test_the_axes_inside_their_limits_get_exactly_their_sigma_rates(a, z, m, hal
             assert u[i] in (lo, hi)
         else:
             assert got[i] == pytest.approx(z[i], abs=1e-9 * (1 + abs(z[i]) + np.abs(m).max()))
-    if all(b[2 * i] <= free[i] <= b[2 * i + 1] for i in range(3)):
+    eps = 1e-9 * (1.0 + np.abs(free).max())  # a solution on a bound may round either way
+    if all(b[2 * i] + eps <= free[i] <= b[2 * i + 1] - eps for i in range(3)):
         assert not any(held)
 
 

@@ -296,6 +296,7 @@ class SuperTwistingController:
         if decoupled and discretization == "explicit":
             raise ValueError(EXPLICIT_DECOUPLED)
         self.decoupled = decoupled
+        self._proper = discretization == "proper"
         self._corrective = (
             self._corrective_proper if discretization == "proper" else self._corrective_classic
         )
@@ -412,7 +413,7 @@ class SuperTwistingController:
         """One axis of the discretization's step on sigma_i = g, z within [lo, hi]; pure (the
         integral's next value is returned, not stored)."""
         k1, k2, aw, nm = self.k1[i], self.k2[i], self.anti_windup, self.nu_max[i]
-        if self.discretization == "proper":
+        if self._proper:
             return sta.proper_step_p(g, self._nu[i], p, k1, k2, h, lo, hi, aw, nm,
                                      self.k3[i], self.k4[i])  # fmt: skip
         return self._step(g, self._nu[i], k1, k2, h, lo, hi, aw, nm)
@@ -423,8 +424,8 @@ class SuperTwistingController:
         """The corrective step on sigma = M s (module docstring, "Decoupled sliding"): returns
         (sigma, z in s coordinates within the bounds b, the axes at their limits)."""
         a, m = decoupling(q, w, ref, s)
-        g = _cross_add(s, a, s)
-        proper = self.discretization == "proper"
+        g = _m_times(a, s)
+        proper = self._proper
         p = self._perturbation(g[0], g[1], g[2], h) if proper else _ZERO3
         # unconstrained, then mapped back and clipped in the actuators' coordinates
         step = self._sigma_step
@@ -438,7 +439,7 @@ class SuperTwistingController:
         if sat[0] or sat[1] or sat[2]:
             # an axis at its limit gets the sigma-rate it is given, and its step is held to it
             # (the conditioned update (C) / the anti-windup); the others get what they asked for
-            za = _cross_add(u, a, u, m)
+            za = _m_times(a, u, m)
             z = (za[0] if sat[0] else z[0], za[1] if sat[1] else z[1], za[2] if sat[2] else z[2])
             steps = (
                 step(0, g[0], h, z[0], z[0], p[0]) if sat[0] else steps[0],
@@ -501,14 +502,7 @@ class SuperTwistingController:
 def decoupling(q: Quat, w: Vec3, ref: RefSample, s: Vec3) -> tuple[Vec3, Vec3]:
     """``(a, a' x s)`` of the decoupled sliding variable sigma = s + a x s, a = e_q / eta
     (module docstring), eta floored at ETA_MIN; q unit."""
-    qw, qx, qy, qz = q
-    dw, dx, dy, dz = ref.q_d
-    eta = dw * qw + dx * qx + dy * qy + dz * qz  # q_e = conj(q_d) q, as multiplicative_terms
-    ex = dw * qx - dx * qw - dy * qz + dz * qy
-    ey = dw * qy + dx * qz - dy * qw - dz * qx
-    ez = dw * qz - dx * qy + dy * qx - dz * qw
-    if eta < 0.0:
-        eta, ex, ey, ez = -eta, -ex, -ey, -ez
+    eta, ex, ey, ez = quat.error(q, ref.q_d)
     od = ref.omega_d_rad_s
     rx, ry, rz = _rotate_inv(eta, ex, ey, ez, od[0], od[1], od[2])
     vx, vy, vz = w[0] - rx, w[1] - ry, w[2] - rz  # e_w
@@ -527,12 +521,12 @@ def decoupling(q: Quat, w: Vec3, ref: RefSample, s: Vec3) -> tuple[Vec3, Vec3]:
     return (ax, ay, az), (py * s2 - pz * s1, pz * s0 - px * s2, px * s1 - py * s0)
 
 
-def _cross_add(v: Vec3, a: Vec3, x: Vec3, c: Vec3 = _ZERO3) -> Vec3:
-    """``v + a x x + c``: M x (+ c) with v = x, M = I + [a x]."""
+def _m_times(a: Vec3, x: Vec3, c: Vec3 = _ZERO3) -> Vec3:
+    """``M x + c = x + a x x + c``, M = I + [a x]."""
     return (
-        v[0] + (a[1] * x[2] - a[2] * x[1]) + c[0],
-        v[1] + (a[2] * x[0] - a[0] * x[2]) + c[1],
-        v[2] + (a[0] * x[1] - a[1] * x[0]) + c[2],
+        x[0] + (a[1] * x[2] - a[2] * x[1]) + c[0],
+        x[1] + (a[2] * x[0] - a[0] * x[2]) + c[1],
+        x[2] + (a[0] * x[1] - a[1] * x[0]) + c[2],
     )
 
 
