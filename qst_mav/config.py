@@ -300,7 +300,11 @@ class ControllerConfig:
         choices=("multiplicative", "paper"),
         doc="multiplicative q_d^-1 q (default) or the paper's additive eq 18",
     )
-    discretization: str = opt("implicit", choices=("implicit", "explicit", "proper"))
+    discretization: str = opt(
+        "proper",
+        choices=("proper", "implicit", "explicit"),
+        doc="proper (default; Seeber-Andritsch 2025, qst_mav/control/sta.py), implicit or explicit",
+    )
     lambda_: V3 = opt(key="lambda", unit="1/s", length=3, lo=0.0, lo_open=True, hi=1e3)
     k1: V3 = opt(unit="rad^0.5/s^1.5", length=3, lo=0.0, lo_open=True, hi=1e5)
     k2: V3 = opt(unit="rad/s^3", length=3, lo=0.0, lo_open=True, hi=1e6)

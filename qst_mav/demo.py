@@ -1,6 +1,7 @@
 """``qst-mav demo``: the paper's stabilisation test (section V.A) flown end to end, in real time.
 
-It starts the bundled SITL (the Quanser 3-DOF Hover config, real time, starting from
+It starts the bundled SITL (the Quanser 3-DOF Hover with the recommended rig config,
+``configs/quanser_3dof_designed.toml``, the gain designer's output; real time, starting from
 ``experiment.initial_attitude``, the paper's q = (0.96, 0.2, 0.2, -0.1), about 18, 18, -9 deg)
 and the companion daemon against it over UDP, exactly as ``qst-mav sitl`` and ``qst-mav run``
 would run on two machines; shows progress while the daemon flies the vehicle back to level for
@@ -11,7 +12,7 @@ pulse at 15 s is inside a 20 s demo): the first line and the figure's title say 
 disturbances the flight has (:func:`disturbances`).
 
 Converged means: over the last quarter of the run (at least 0.5 s) the true attitude error
-stays under ``--tolerance-deg`` (1 deg; the settling takes about 4 s, set by lambda, and the
+stays under ``--tolerance-deg`` (1 deg; the settling takes about 0.8 s, set by lambda, and the
 rig's 8192-count encoders leave a few hundredths of a degree). Otherwise the exit status is 1;
 a bad argument or configuration is a one-line error and exit status 2.
 """
@@ -184,7 +185,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         metavar="FILE",
-        help="TOML configuration (default: the shipped quanser_3dof.toml)",
+        help="TOML configuration (default: the shipped quanser_3dof_designed.toml; the paper's "
+        "Table II gains: quanser_3dof)",
     )
     p.add_argument(
         "--duration", type=float, metavar="S", help="seconds to fly (default experiment.duration_s)"
@@ -216,6 +218,10 @@ def run(args: argparse.Namespace) -> int:
         return 1
 
 
+# The recommended rig config (the gain designer's output; docs/COMPARISON.md, issue 13).
+DEFAULT_CONFIG = "quanser_3dof_designed"
+
+
 class DemoError(QstMavError, RuntimeError):
     pass
 
@@ -228,7 +234,7 @@ def _run(args: argparse.Namespace, console: Any) -> int:
     else:
         from qst_mav.configfile import shipped_config
 
-        cfg_path = shipped_config("quanser_3dof")
+        cfg_path = shipped_config(DEFAULT_CONFIG)
     cfg = config.load(cfg_path)
     duration = args.duration if args.duration is not None else cfg.experiment.duration_s
     cliargs.positive(duration, "--duration", hi=config.MAX_RUN_S)

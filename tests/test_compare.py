@@ -344,8 +344,21 @@ def test_controller_variants_fly_another_configs_gains(capsys: pytest.CaptureFix
             proper.k3,
             proper.k4,
         )
-    # the plain kind still flies the scenario's own (tuned, implicit) gains
-    cfg, _ = configs(Task("sta", "stabilize", 0, 1.0), spec_of("stabilize", 0, 1.0))
+    # the plain kind flies the scenario's own gains: the rig's default, the designer's output;
+    # on the free body too (its own file has the paper's gains), the sensors staying the body's
+    designed = config.load(str(CONFIGS / "quanser_3dof_designed.toml")).controller
+    for scenario in ("stabilize", "random-so3"):
+        cfg, _ = configs(Task("sta", scenario, 0, 1.0), spec_of(scenario, 0, 1.0))
+        c = cfg.controller
+        assert (c.discretization, c.lambda_, c.k3, c.k4, c.decoupled) == (
+            "proper",
+            designed.lambda_,
+            designed.k3,
+            designed.k4,
+            True,
+        )
+    assert cfg.sensors.gyro  # the last one, the free body, keeps its gyro
+    cfg, _ = configs(Task("sta-tuned", "stabilize", 0, 1.0), spec_of("stabilize", 0, 1.0))
     assert cfg.controller.discretization == "implicit" and cfg.controller.k3 == (0.0, 0.0, 0.0)
     for bad in ("sta@nope", "sta-nope", "pid@proper", "px4-cascade@proper", "sta@/no/such.toml"):
         assert main(["compare", "--controllers", bad, "--out", "/nonexistent/x"]) == 2

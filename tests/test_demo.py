@@ -51,8 +51,9 @@ def test_demo_runs_and_writes_its_plot(tmp_path):
     assert tuple(summary) == SUMMARY_KEYS and summary["cycles"] > 1000
     assert (out / "ground_truth.csv").stat().st_size > 0
     assert (out / "traffic.tlog").stat().st_size > 0
-    assert "34.7 deg from" in p.stdout.replace("\n", " ")
-    assert "no disturbances (3 pulses after the flight's end" in p.stdout.replace("\n", " ")
+    words = " ".join(p.stdout.split())  # rich wraps at 80 columns, with a trailing space
+    assert "34.7 deg from" in words and "quanser_3dof_designed.toml" in words
+    assert "no disturbances (3 pulses after the flight's end" in words
 
 
 @pytest.mark.slow

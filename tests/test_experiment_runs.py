@@ -29,7 +29,8 @@ COMMON_KEYS = {
 }
 HEAD_KEYS = {"experiment", "config", "discretization", "duration_s"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-QUANSER = configfile.shipped_config("quanser_3dof_tuned")
+QUANSER = configfile.shipped_config("quanser_3dof_designed")  # the rig experiments' default
+TUNED = configfile.shipped_config("quanser_3dof_tuned")
 
 
 def fly(name, tmp_path, **kw):
@@ -49,7 +50,7 @@ def test_stabilize_in_process(tmp_path):
     out = o.out_dir
     m = json.loads((out / "metrics.json").read_text())
     assert set(m) == HEAD_KEYS | COMMON_KEYS
-    assert m["experiment"] == "stabilize" and m["discretization"] == "implicit"
+    assert m["experiment"] == "stabilize" and m["discretization"] == "proper"
     assert m["config"] == str(QUANSER) and m["duration_s"] == 6.0
     check_pngs(out, ["quaternion.png", "euler.png", "torques.png", "sliding.png", "error.png"])
 
@@ -67,7 +68,7 @@ def test_stabilize_in_process(tmp_path):
     assert np.all(tr.d_nm == 0.0)
     derived = tomllib.loads((out / "config.toml").read_text())
     assert derived["disturbance"]["pulses"] == []
-    assert derived["controller"]["discretization"] == "implicit"
+    assert derived["controller"]["discretization"] == "proper"
     # It is stabilizing: after 6 s the error is a small fraction of the initial 34.7 deg.
     err = metrics.error_deg(tr)
     assert err[0] == pytest.approx(34.7, abs=0.1)
@@ -149,7 +150,7 @@ def test_compare_draws_both_discretizations(tmp_path, capsys):
     out = tmp_path / "cmp"
     rc = main(
         ["experiment", "stabilize", "--transport", "inprocess", "--duration", "1.5",
-         "--compare", "--out", str(out), "-q"]
+         "--config", str(TUNED), "--compare", "--out", str(out), "-q"]
     )  # fmt: skip
     assert rc in (0, 1)  # 1.5 s is too short to meet the threshold: the verdict is printed
     text = capsys.readouterr().out
@@ -161,6 +162,18 @@ def test_compare_draws_both_discretizations(tmp_path, capsys):
     assert json.loads((out / "metrics.json").read_text())["discretization"] == "implicit"
     run = json.loads((out / "run.json").read_text())
     assert run["options"]["transport"] == "inprocess" and run["options"]["compare"] is True
+
+
+def test_compare_is_refused_before_flying_a_law_only_the_proper_step_takes(tmp_path, capsys):
+    """The default config's k3, k4 and decoupled sliding need the proper step: --compare
+    (explicit, same gains) says so in one line and flies nothing."""
+    out = tmp_path / "cmp"
+    rc = main(["experiment", "stabilize", "--transport", "inprocess", "--compare",
+               "--out", str(out), "-q"])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.count("\n") == 0, err
+    assert "--compare flies the explicit discretization" in err and "k3 and k4" in err
+    assert not (out / "metrics.json").exists()
 
 
 @pytest.mark.parametrize(

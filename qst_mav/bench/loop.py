@@ -1,6 +1,6 @@
 """``qst-mav bench loop``: the in-process closed loop's throughput, and a campaign's.
 
-* loop: the rig (``configs/quanser_3dof_tuned.toml``: 250 Hz control, 1 kHz RK4 plant,
+* loop: the rig (``configs/quanser_3dof_designed.toml``: 250 Hz control, 1 kHz RK4 plant,
   encoders, attitude-only Kalman filter told the torque, super-twisting law) flying the
   paper's stabilisation run in this process, ``--repeat`` times; simulated seconds per wall
   second and per CPU second of this process (the per-core figure: on a shared machine the

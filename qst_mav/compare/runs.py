@@ -16,7 +16,7 @@ from typing import Any
 
 from qst_mav import config, configfile
 from qst_mav.compare import metrics
-from qst_mav.compare.scenarios import SCENARIOS, Spec, spec_of
+from qst_mav.compare.scenarios import RIG, SCENARIOS, Spec, spec_of
 from qst_mav.config import CONTROLLER_KINDS, Config, ConfigError, ControllerConfig
 from qst_mav.experiments import inprocess
 from qst_mav.experiments.trace import Trace
@@ -132,10 +132,14 @@ def configs(
     task: Task, spec: Spec, overrides: dict[str, Any] | None = None
 ) -> tuple[Config, Config]:
     """The companion's configuration and the vehicle's for one run; ``overrides`` (dotted keys)
-    go on both last, over the scenario's and the controller's own changes."""
+    go on both last, over the scenario's and the controller's own changes. Plain ``sta`` on a
+    base other than the rig (the free body) flies the rig default's [controller]."""
     source = configfile.shipped_config(spec.base)
     raw = configfile.read_raw(source)
-    both = {**spec.changes, **controller_changes(task.controller), **(overrides or {})}
+    law = task.controller
+    if law == "sta" and spec.base != RIG:
+        law = f"sta@{RIG}"  # the default law on every plant: the free body has the rig's inertia
+    both = {**spec.changes, **controller_changes(law), **(overrides or {})}
     if not any(k == "disturbance.pulses" for k in spec.plant_changes):
         both["disturbance.pulses"] = []  # the shipped rig file carries the paper's pulses
     label = f"{source} [{task.controller}, {task.scenario}]"

@@ -30,7 +30,8 @@ from qst_mav import quat
 from qst_mav.experiments.netem import LinkModel
 from qst_mav.quat import Quat
 
-RIG = "quanser_3dof_tuned"
+# The recommended rig config (the gain designer's output); `sta` flies its [controller].
+RIG = "quanser_3dof_designed"
 FREE_BODY = "free_body"
 SCENARIO_STREAM = 0x5CE7
 PAPER_START: Quat = quat.normalize((0.96, 0.2, 0.2, -0.1))
@@ -168,8 +169,9 @@ _ENTRIES = (
     ),
     Scenario(
         "random-so3",
-        "free body (configs/free_body.toml: ideal 2 N m actuators, gyro, attitude noise), from "
-        "an attitude uniform on SO(3) to level",
+        "free body (configs/free_body.toml: ideal 2 N m actuators, gyro, attitude noise; `sta` "
+        "flies the rig's default gains, the same inertia), from an attitude uniform on SO(3) "
+        "to level",
         _random_so3,
         ("settling_time_s", "final_error_deg"),
     ),

@@ -24,9 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         metavar="FILE",
-        help="TOML configuration (default: the shipped quanser_3dof_tuned.toml, the rig with "
-        "k1 retuned for its encoders; free_body.toml for singularity; the paper's own gains "
-        "on the rig: configs/quanser_3dof.toml)",
+        help="TOML configuration (default: the shipped quanser_3dof_designed.toml, the gain "
+        "designer's rig config; free_body.toml for singularity; the paper's own gains on the "
+        "rig: configs/quanser_3dof.toml; the earlier default, k1 retuned and implicit: "
+        "configs/quanser_3dof_tuned.toml)",
     )
     p.add_argument("--out", metavar="DIR", help="output directory (default results/EXPERIMENT)")
     p.add_argument(

@@ -9,8 +9,9 @@
 * ``singularity`` (V.D, Figs 10-13): a free body from theta = phi = 90 deg, psi = 180 deg,
   quaternion and Euler-angle laws; threshold: the quaternion law converges.
 
-The rig experiments default to ``configs/quanser_3dof_tuned.toml`` (the paper's k1 retuned for
-the rig's encoders; docs/EXPERIMENTS.md has the paper's own gains' numbers too).
+The rig experiments default to ``configs/quanser_3dof_designed.toml``, the gain designer's output
+(proper discretization, decoupled sliding); docs/EXPERIMENTS.md has the paper's own gains' numbers
+and the earlier default's (``configs/quanser_3dof_tuned.toml``, k1 retuned, implicit) too.
 
 Each run derives its configuration from the user's (:mod:`qst_mav.configfile`): the discretization
 asked for, the start attitude, no disturbance pulses except in ``robust``, and a stale-telemetry
@@ -105,9 +106,10 @@ class Plan:
 
 
 _Q = ("quaternion",)
-# The rig with k1 retuned for its encoders (see the file and docs/EXPERIMENTS.md); the paper's
-# Table II gains are configs/quanser_3dof.toml, flown with --config.
-RIG = "quanser_3dof_tuned"
+# The recommended rig config, the gain designer's output (its header; docs/EXPERIMENTS.md); the
+# paper's Table II gains are configs/quanser_3dof.toml and the earlier default (k1 retuned,
+# implicit) configs/quanser_3dof_tuned.toml, each flown with --config.
+RIG = "quanser_3dof_designed"
 PLANS: dict[str, Plan] = {
     "stabilize": Plan("stabilize", RIG, "hold", False, False, _Q, "duration_s"),
     "track": Plan("track", RIG, "sine", True, False, _Q, "track_duration_s"),
@@ -299,6 +301,23 @@ def parse_override(text: str) -> tuple[str, Any]:
     except tomllib.TOMLDecodeError:
         v = value.strip()
     return key, v
+
+
+def _check_compare(source: Path, other: str) -> None:
+    """ValueError (one line) before anything flies when ``--compare``'s second discretization
+    cannot take the config's law (k3, k4, the perturbation filter and decoupled sliding are the
+    proper step's only)."""
+    try:
+        config.load_dict(
+            configfile.edit(configfile.read_raw(source), {"controller.discretization": other}),
+            str(source),
+        )
+    except QstMavError as exc:
+        raise ValueError(
+            f"--compare flies the {other} discretization with the same gains, and {source.name} "
+            f"cannot take it ({exc}); compare with --config configs/quanser_3dof_tuned.toml "
+            "--compare, or fly --discretization explicit|implicit on that file"
+        ) from None
 
 
 def _derive(
@@ -509,12 +528,14 @@ def run_experiment(opts: Options, progress: ProgressFactory = _no_progress) -> O
             f"{source}: the robust experiment needs [disturbance] pulses (the shipped "
             "quanser_3dof*.toml have the paper's 15 s pitch, 30 s roll, 45 s both)"
         )
+    other = "implicit" if disc == "explicit" else "explicit"
+    if opts.compare:
+        _check_compare(source, other)
     out = opts.out_dir or Path("results") / plan.name
     t_wall = time.monotonic()
     m, traces, files = _fly_one(plan, opts, source, disc, out, progress)
     outcome = Outcome(out, m, _checks(plan, cfg0, m), files)
     if opts.compare:
-        other = "implicit" if disc == "explicit" else "explicit"
         cm, ctraces, cfiles = _fly_one(
             plan, opts, source, other, out / f"compare-{other}", progress
         )
