@@ -667,6 +667,31 @@ def actuator_torque_authority(a: ActuatorConfig) -> V3:
 T = TypeVar("T")
 
 
+def _check_euler(path: str, c: ControllerConfig) -> None:
+    """The Euler-angle law reads lambda, k1, k2 only: a quaternion-law term in its config would
+    silently fly other gains than the file says."""
+    if c.kind != "euler-sta":
+        return
+    extra = [
+        key
+        for key, on in (
+            ("k3", any(c.k3)),
+            ("k4", any(c.k4)),
+            ("perturbation_filter_s", c.perturbation_filter_s > 0.0),
+            ("decoupled", c.decoupled),
+            ("surface", c.surface != "linear"),
+        )
+        if on
+    ]
+    if extra:
+        raise _fail(
+            path,
+            f"controller.{extra[0]}",
+            f'kind = "euler-sta" takes lambda, k1 and k2 only; {", ".join(extra)} '
+            'belong to the quaternion law (kind = "sta")',
+        )
+
+
 def _fail(path: str, key: str, msg: str) -> ConfigError:
     return ConfigError(f"{path}: [{key}] {msg}")
 
@@ -825,6 +850,7 @@ def _post_checks(cfg: Config, path: str) -> Config:
         raise _fail(
             path, "controller.surface", 'surface = "limited" needs error = "multiplicative"'
         )
+    _check_euler(path, c)
     a = cfg.actuators
     if a.kind == "quanser" and a.bias_voltage_v >= a.voltage_limit_v:
         raise _fail(

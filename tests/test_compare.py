@@ -358,8 +358,16 @@ def test_controller_variants_fly_another_configs_gains(capsys: pytest.CaptureFix
             True,
         )
     assert cfg.sensors.gyro  # the last one, the free body, keeps its gyro
-    cfg, _ = configs(Task("sta-tuned", "stabilize", 0, 1.0), spec_of("stabilize", 0, 1.0))
-    assert cfg.controller.discretization == "implicit" and cfg.controller.k3 == (0.0, 0.0, 0.0)
+    tuned = config.load(str(CONFIGS / "quanser_3dof_tuned.toml")).controller
+    for name in ("sta-tuned", "euler-sta"):  # the Euler law flies the gains it was written for
+        cfg, _ = configs(Task(name, "stabilize", 0, 1.0), spec_of("stabilize", 0, 1.0))
+        c = cfg.controller
+        assert (c.kind, c.discretization, c.k1, c.k2) == (
+            name.split("-tuned")[0],
+            "implicit",
+            tuned.k1,
+            tuned.k2,
+        )
     for bad in ("sta@nope", "sta-nope", "pid@proper", "px4-cascade@proper", "sta@/no/such.toml"):
         assert main(["compare", "--controllers", bad, "--out", "/nonexistent/x"]) == 2
         err = capsys.readouterr().err.strip()

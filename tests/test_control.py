@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from support import CONFIGS
 
-from qst_mav import config, quat
+from qst_mav import config, configfile, quat
 from qst_mav.control import ControlStatus, SuperTwistingController
 from qst_mav.control.factory import controller_from_config
 from qst_mav.control.reference import Hold, Sine
@@ -175,7 +175,20 @@ def test_grid_converges_decoupled(disc):
     _fly_grid(disc, decoupled=True)
 
 
-def _fly_grid(disc, **kw):
+@pytest.mark.slow
+def test_grid_converges_with_the_default_law():
+    """The same grid flown by the default law: the rig's recommended config's [controller]
+    (configs/quanser_3dof_designed.toml: proper, decoupled, k3, k4, the perturbation filter)
+    on the free body (the rig's inertia, 2 N m on every axis)."""
+    raw = configfile.read_raw(CONFIGS / "free_body.toml")
+    raw["controller"] = configfile.read_raw(CONFIGS / "quanser_3dof_designed.toml")["controller"]
+    cfg = config.load_dict(raw, "free body, the default law")
+    assert cfg.controller.discretization == config.ControllerConfig.discretization == "proper"
+    assert cfg.controller.decoupled and any(cfg.controller.k4)
+    _fly_grid(None, factory=lambda: controller_from_config(cfg))
+
+
+def _fly_grid(disc, factory=None, **kw):
     starts, goals = _grid()
     rng = np.random.default_rng(7)
     worst = 0.0
@@ -184,7 +197,7 @@ def _fly_grid(disc, **kw):
         for qd in goals:
             e0 = math.degrees(quat.angle_between(q0, qd))
             n_179 += e0 > 178.9
-            ctrl = make(discretization=disc, **GRID_GAINS, **kw)
+            ctrl = factory() if factory else make(discretization=disc, **GRID_GAINS, **kw)
             t, _, tau, sts = simulate(ctrl, q0, Hold(qd), 10.0, every=2, rng=rng)
             err = np.array([s.error_deg for s in sts])
             assert np.all(np.isfinite(tau)) and np.all(np.isfinite(err))

@@ -78,3 +78,23 @@ def test_loses_control_at_the_paper_singular_attitude():
     qc = SuperTwistingController(J, **PAPER_GAINS, torque_limit_nm=LIM)
     _, _, _, sts_q = simulate(qc, q0, Hold(SINGULAR), 15.0)
     assert sts_q[-1].error_deg < 0.1
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("k3", [1.0, 1.0, 1.0]), ("k4", [0.0, 0.0, 5.0]), ("perturbation_filter_s", 0.01),
+     ("decoupled", True), ("surface", "limited")],
+)  # fmt: skip
+def test_a_quaternion_law_term_is_refused_for_the_euler_law(key, value):
+    """The Euler law reads lambda, k1, k2 only: the file's other terms are refused by name
+    instead of flown without (the default rig config has all of them)."""
+    from qst_mav import configfile
+
+    raw = configfile.read_raw(CONFIGS / "quanser_3dof_tuned.toml")
+    raw["controller"].update({"kind": "euler-sta", "discretization": "proper", key: value})
+    with pytest.raises(config.ConfigError, match=rf"\[controller\.{key}\] kind = \"euler-sta\""):
+        config.load_dict(raw, "mine.toml")
+    raw = configfile.read_raw(CONFIGS / "quanser_3dof_designed.toml")
+    raw["controller"]["kind"] = "euler-sta"
+    with pytest.raises(config.ConfigError, match="k3, k4, perturbation_filter_s, decoupled"):
+        config.load_dict(raw, "designed.toml")

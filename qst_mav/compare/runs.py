@@ -128,17 +128,25 @@ def controller_changes(name: str) -> dict[str, Any]:
     return changes
 
 
+# Laws that read only lambda, k1, k2 of the super-twisting [controller] fly, on the rig, the
+# gains they were written for (the designer's k2 is a floor, its k3 and k4 carry the integral).
+_OWN_GAINS = {"euler-sta": "quanser_3dof_tuned"}
+
+
 def configs(
     task: Task, spec: Spec, overrides: dict[str, Any] | None = None
 ) -> tuple[Config, Config]:
     """The companion's configuration and the vehicle's for one run; ``overrides`` (dotted keys)
     go on both last, over the scenario's and the controller's own changes. Plain ``sta`` on a
-    base other than the rig (the free body) flies the rig default's [controller]."""
+    base other than the rig (the free body) flies the rig default's [controller]; plain
+    ``euler-sta`` on the rig the tuned file's (:data:`_OWN_GAINS`)."""
     source = configfile.shipped_config(spec.base)
     raw = configfile.read_raw(source)
     law = task.controller
     if law == "sta" and spec.base != RIG:
         law = f"sta@{RIG}"  # the default law on every plant: the free body has the rig's inertia
+    elif law in _OWN_GAINS and spec.base == RIG:
+        law = f"{law}@{_OWN_GAINS[law]}"
     both = {**spec.changes, **controller_changes(law), **(overrides or {})}
     if not any(k == "disturbance.pulses" for k in spec.plant_changes):
         both["disturbance.pulses"] = []  # the shipped rig file carries the paper's pulses
