@@ -124,3 +124,17 @@ def test_bench_sta_noise_set_changes_a_variants_law(capsys: pytest.CaptureFixtur
     assert changed["change"] == {"controller.perturbation_filter_s": 0.08}
     assert base["pulse_peak_deg"] > 0.5 and changed["pulse_peak_deg"] > 0.5
     assert changed["tv_nm"] != base["tv_nm"]
+
+
+def test_count_crossings_are_the_true_attitudes_count_changes() -> None:
+    """The rest anatomy's crossing count: the true attitude's encoder count changes per axis
+    over the last 10 s, on a synthetic trace that crosses known boundaries; none without
+    encoders."""
+    from qst_mav import quat
+    from qst_mav.bench.sta_noise import _crossings
+
+    step = 2.0 * np.pi / 8192
+    roll = np.array([0.0, 0.4, 0.6, 0.6, 0.4, 1.6, 1.6]) * step  # 0, 0, 1, 1, 0, 2, 2
+    q = np.array([quat.from_euler(float(r), 0.0, 2.2 * step) for r in roll])
+    assert _crossings(q, 8192) == {"count_crossings_last10s": [3, 0, 0]}
+    assert _crossings(q, None) == {}

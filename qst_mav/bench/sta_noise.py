@@ -10,8 +10,11 @@ sides (e.g. ``disturbance.constant_nm=[0,0,0]``, ``sensors.encoder_counts_per_re
 and prints per run: the settling time and, with pulses, their peak and recovery (when
 defined), the steady error (largest error over the last 2 s), the mean error over
 the last 2 s, the torque total variation over the run and over its last 10 s per axis, and
-the RMS of the sliding variable s over the last 10 s (rad/s). A change goes on last, over the
-scenario's and the controller's own keys, so ``controller.k3=[...]`` changes a variant too.
+the RMS of the sliding variable s over the last 10 s (rad/s), and on a plant with encoders how
+often the true attitude crossed a count boundary in those 10 s (roll, pitch, yaw): at rest the
+torque activity is about a fixed amount per crossing, so the crossings say how hard the rest
+loop hunts (docs/COMPARISON.md, "What is behind"). A change goes on last, over the scenario's
+and the controller's own keys, so ``controller.k3=[...]`` changes a variant too.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import math
 import numpy as np
 
 from qst_mav.compare import metrics, runs
+from qst_mav.encoder_model import encoder_counts
 from qst_mav.experiments import metrics as em
 
 
@@ -39,7 +43,17 @@ def fly(task: runs.Task, extra: dict[str, object]) -> dict[str, object]:
         "tv_nm": round(row["torque_tv_nm"], 1),
         "tv_last10s_nm": [round(x, 2) for x in em.total_variation(tr.tau_nm[late])],
         "s_rms_last10s": [round(float(x), 5) for x in np.sqrt(np.mean(tr.s[late] ** 2, axis=0))],
+        **_crossings(tr.q[late], vehicle.sensors.encoder_counts_per_rev),
     }
+
+
+def _crossings(q: np.ndarray, counts_per_rev: int | None) -> dict[str, list[int]]:
+    """``count_crossings_last10s``: count changes of the true attitude per axis (roll, pitch,
+    yaw), none without encoders."""
+    if not counts_per_rev:
+        return {}
+    c = np.array([encoder_counts(tuple(row), counts_per_rev) for row in q])[:, ::-1]
+    return {"count_crossings_last10s": [int(x) for x in np.count_nonzero(np.diff(c, axis=0), 0)]}
 
 
 def _finite(x: object) -> bool:
