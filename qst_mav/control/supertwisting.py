@@ -103,10 +103,9 @@ Discretization (:mod:`qst_mav.control.sta`): ``implicit`` (this constructor's de
 for the tests and callers written against it; ``controller.discretization`` defaults to
 ``proper``), ``explicit``, or ``proper``, which keeps per axis the last s and z and a model
 of the actuator lag (``actuator_time_constant_s``, from ``cfg.actuators``) to reconstruct the
-perturbation (eq
-P3-P3'), low-passed with ``perturbation_filter_s`` (eq P3f; 0 = none), and takes the
-generalized super-twisting linear terms ``k3`` [1/s], ``k4`` [1/s^2] (default 0; only with
-``proper``).
+perturbation (eq P3-P3'), low-passed with ``perturbation_filter_s`` (eq P3f; 0 = none), and
+takes the generalized super-twisting linear terms ``k3`` [1/s], ``k4`` [1/s^2] (default 0;
+only with ``proper``).
 
 Hot path: plain floats and tuples, no numpy, no I/O, no clock; ``dt_s`` (the sampling and
 hold interval, > 0) is passed in. Measured by ``qst-mav bench controller``.
