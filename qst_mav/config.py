@@ -688,7 +688,7 @@ def _check_euler(path: str, c: ControllerConfig) -> None:
             path,
             f"controller.{extra[0]}",
             f'kind = "euler-sta" takes lambda, k1 and k2 only; {", ".join(extra)} '
-            'belong to the quaternion law (kind = "sta")',
+            f'belong{"s" if len(extra) == 1 else ""} to the quaternion law (kind = "sta")',
         )
 
 
@@ -836,6 +836,7 @@ def _post_checks(cfg: Config, path: str) -> Config:
             f"controller.{table}",
             f"missing required table: controller.kind = {c.kind!r} takes its gains from it",
         )
+    _check_euler(path, c)  # first: its terms are refused whatever the discretization
     if c.discretization != "proper" and any(c.k3 + c.k4):
         raise _fail(path, "controller.k3", 'k3 and k4 need discretization = "proper"')
     if c.discretization != "proper" and c.perturbation_filter_s > 0.0:
@@ -850,7 +851,6 @@ def _post_checks(cfg: Config, path: str) -> Config:
         raise _fail(
             path, "controller.surface", 'surface = "limited" needs error = "multiplicative"'
         )
-    _check_euler(path, c)
     a = cfg.actuators
     if a.kind == "quanser" and a.bias_voltage_v >= a.voltage_limit_v:
         raise _fail(

@@ -13,7 +13,11 @@ disturbances the flight has (:func:`disturbances`).
 
 Converged means: over the last quarter of the run (at least 0.5 s) the true attitude error
 stays under ``--tolerance-deg`` (1 deg; the settling takes about 0.8 s, set by lambda, and the
-rig's 8192-count encoders leave a few hundredths of a degree). Otherwise the exit status is 1;
+rig's 8192-count encoders leave a few hundredths of a degree), but for the 3 s after a
+disturbance pulse's start: the robustness experiment's recovery allowance (the 15 s pulse
+pushes the default config 1.6 deg off for 0.8 s); a flight that ends inside an allowance must
+end under the tolerance. The settling time printed is the undisturbed one, before the first
+pulse. Otherwise the exit status is 1;
 a bad argument or configuration is a one-line error and exit status 2.
 """
 
@@ -40,19 +44,35 @@ if TYPE_CHECKING:
 log = logging.getLogger("qst_mav.demo")
 
 
+# The robustness experiment's rule (paper V.C): back under the band within 3 s of a pulse.
+RECOVERY_S = 3.0
+
+
 def check_convergence(
-    t_s: Sequence[float] | np.ndarray, error_deg: Sequence[float] | np.ndarray, tolerance_deg: float
+    t_s: Sequence[float] | np.ndarray,
+    error_deg: Sequence[float] | np.ndarray,
+    tolerance_deg: float,
+    pulse_starts_s: Sequence[float] = (),
 ) -> tuple[bool, float, float | None]:
     """(converged, worst error in the final window, settling time): the window is the last
-    quarter of the run (at least 0.5 s); the settling time is the first time after which the
-    error stays under the tolerance (``None`` if it never does)."""
+    quarter of the run (at least 0.5 s) but the RECOVERY_S after each pulse's start (the
+    robustness experiment's allowance; a flight that ends inside one must end under the
+    tolerance); the settling time is the first time after which the error stays under the
+    tolerance until the first pulse (``None`` if it never does)."""
     t = np.asarray(t_s, dtype=float)
     e = np.asarray(error_deg, dtype=float)
     if t.size == 0:
         return False, math.nan, None
     span = t[-1] - t[0]
-    start = t[-1] - max(0.25 * span, 0.5)
-    worst = float(np.nanmax(e[t >= start]))
+    judged = t >= t[-1] - max(0.25 * span, 0.5)
+    for p in pulse_starts_s:
+        judged &= ~((t >= p) & (t < p + RECOVERY_S))
+    judged[-1] = True
+    worst = float(np.nanmax(e[judged]))
+    before = t < min(pulse_starts_s, default=math.inf)
+    t, e = t[before], e[before]
+    if t.size == 0:
+        return bool(worst < tolerance_deg), worst, None
     above = np.nonzero(~(e < tolerance_deg))[0]
     if above.size == 0:
         settle: float | None = float(t[0])
@@ -251,7 +271,8 @@ def _run(args: argparse.Namespace, console: Any) -> int:
     t0 = float(cycles["t_s"][0])
     truth = _read(truth_path) if truth_path.is_file() else None
     t_err, err = _true_error(truth, cycles, t0)
-    ok, worst, settle = check_convergence(t_err, err, args.tolerance_deg)
+    starts = [p.t_s for p in cfg.disturbance.pulses if p.t_s < t_err[-1]]
+    ok, worst, settle = check_convergence(t_err, err, args.tolerance_deg, starts)
     png = out / "demo.png"
     verdict = "converged" if ok else "did NOT converge"
     plot(

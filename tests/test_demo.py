@@ -32,12 +32,35 @@ def test_convergence_rule():
     assert check_convergence([], [], 5.0)[0] is False
 
 
+def test_convergence_rule_gives_a_pulse_the_robustness_allowance():
+    """A pulse inside the final window: the 3 s after its start are judged by recovery, not by
+    the tolerance; the settling time is the undisturbed one."""
+    t = np.arange(0.0, 20.0, 0.01)
+    err = np.where(t < 0.8, 30.0, 0.02)
+    pushed = err.copy()
+    pushed[(t >= 15.0) & (t < 15.8)] = 1.64  # the default config's 15 s pulse, in size
+    ok, worst, settle = check_convergence(t, pushed, 1.0, [15.0])
+    assert ok and worst == 0.02 and settle == pytest.approx(0.8, abs=0.011)
+    assert not check_convergence(t, pushed, 1.0)[0]  # without the allowance it fails
+    late = err.copy()
+    late[(t >= 15.0) & (t < 18.2)] = 1.64  # not back within 3 s
+    ok, worst, _ = check_convergence(t, late, 1.0, [15.0])
+    assert not ok and worst == 1.64
+    short = t < 16.0  # the flight ends inside the allowance: it must end under the tolerance
+    assert check_convergence(t[short], pushed[short], 1.0, [15.0])[0]
+    ending = pushed.copy()
+    ending[(t >= 15.0) & (t < 16.0)] = 1.64
+    ok, worst, _ = check_convergence(t[short], ending[short], 1.0, [15.0])
+    assert not ok and worst == 1.64
+    assert check_convergence(t, pushed, 1.0, [15.0, 25.0])[0]  # one after the flight: harmless
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_demo_runs_and_writes_its_plot(tmp_path):
     out = tmp_path / "demo"
     p = subprocess.run(
-        [sys.executable, "-m", "qst_mav", "demo", "--duration", "6", "--out-dir", str(out)],
+        [sys.executable, "-m", "qst_mav", "demo", "--duration", "17", "--out-dir", str(out)],
         capture_output=True,
         text=True,
         timeout=80,
@@ -53,7 +76,8 @@ def test_demo_runs_and_writes_its_plot(tmp_path):
     assert (out / "traffic.tlog").stat().st_size > 0
     words = " ".join(p.stdout.split())  # rich wraps at 80 columns, with a trailing space
     assert "34.7 deg from" in words and "quanser_3dof_designed.toml" in words
-    assert "no disturbances (3 pulses after the flight's end" in words
+    # the default config's 15 s pulse is flown, and recovered within the allowance
+    assert "disturbances: 0.3 N m pitch pulse at 15 s for 0.5 s; 2 pulses after" in words
 
 
 @pytest.mark.slow

@@ -91,7 +91,7 @@ def test_a_quaternion_law_term_is_refused_for_the_euler_law(key, value):
     from qst_mav import configfile
 
     raw = configfile.read_raw(CONFIGS / "quanser_3dof_tuned.toml")
-    raw["controller"].update({"kind": "euler-sta", "discretization": "proper", key: value})
+    raw["controller"].update({"kind": "euler-sta", "discretization": "implicit", key: value})
     with pytest.raises(config.ConfigError, match=rf"\[controller\.{key}\] kind = \"euler-sta\""):
         config.load_dict(raw, "mine.toml")
     raw = configfile.read_raw(CONFIGS / "quanser_3dof_designed.toml")

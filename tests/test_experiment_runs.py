@@ -164,16 +164,39 @@ def test_compare_draws_both_discretizations(tmp_path, capsys):
     assert run["options"]["transport"] == "inprocess" and run["options"]["compare"] is True
 
 
-def test_compare_is_refused_before_flying_a_law_only_the_proper_step_takes(tmp_path, capsys):
-    """The default config's k3, k4 and decoupled sliding need the proper step: --compare
-    (explicit, same gains) says so in one line and flies nothing."""
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["stabilize", "--compare"], "--compare flies the explicit discretization"),
+        (["stabilize", "--discretization", "explicit"], "the quaternion law with the explicit"),
+        (
+            ["stabilize", "--config", str(TUNED), "--discretization", "proper", "--compare",
+             "--set", "controller.k3=[1,1,1]"],
+            "--compare flies the explicit discretization",
+        ),
+        (
+            ["singularity", "--config", str(QUANSER)],
+            'the euler law with the proper discretization, and quanser_3dof_designed.toml',
+        ),
+    ],
+)  # fmt: skip
+def test_a_run_its_config_cannot_fly_is_refused_before_anything_flies(
+    tmp_path, capsys, argv, message
+):
+    """Every run's configuration (each discretization flown, each law, with --set) is loaded
+    before the first flies: the default config's k3, k4 and decoupled sliding need the proper
+    step, the Euler law takes none of them; one line, nothing flown."""
     out = tmp_path / "cmp"
-    rc = main(["experiment", "stabilize", "--transport", "inprocess", "--compare",
-               "--out", str(out), "-q"])  # fmt: skip
+    rc = main(["experiment", *argv, "--transport", "inprocess", "--out", str(out), "-q"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.count("\n") == 0, err
-    assert "--compare flies the explicit discretization" in err and "k3 and k4" in err
-    assert not (out / "metrics.json").exists()
+    assert message in err, err
+    assert not (out / "metrics.json").exists() and not list(tmp_path.rglob("trace*.csv"))
+    # the same --set the other way round lets the compare fly: checked with the overrides
+    ok = ["stabilize", "--compare", "--duration", "0.2", "--set", "controller.k3=[0,0,0]",
+          "--set", "controller.k4=[0,0,0]", "--set", "controller.perturbation_filter_s=0",
+          "--set", "controller.decoupled=false"]  # fmt: skip
+    assert main(["experiment", *ok, "--transport", "inprocess", "--out", str(out), "-q"]) in (0, 1)
 
 
 @pytest.mark.parametrize(

@@ -303,21 +303,41 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, v
 
 
-def _check_compare(source: Path, other: str) -> None:
-    """ValueError (one line) before anything flies when ``--compare``'s second discretization
-    cannot take the config's law (k3, k4, the perturbation filter and decoupled sliding are the
-    proper step's only)."""
-    try:
-        config.load_dict(
-            configfile.edit(configfile.read_raw(source), {"controller.discretization": other}),
-            str(source),
-        )
-    except QstMavError as exc:
-        raise ValueError(
-            f"--compare flies the {other} discretization with the same gains, and {source.name} "
-            f"cannot take it ({exc}); compare with --config configs/quanser_3dof_tuned.toml "
-            "--compare, or fly --discretization explicit|implicit on that file"
-        ) from None
+def _preflight(plan: Plan, opts: Options, source: Path, discs: tuple[str, ...]) -> None:
+    """ValueError (one line) before anything flies when a run's configuration would not load:
+    each discretization flown (the second one ``--compare``'s) for each controller, with the
+    run's own changes and ``--set`` (k3, k4, the perturbation filter and decoupled sliding are
+    the proper step's only; the Euler law takes lambda, k1, k2 only)."""
+    raw = configfile.read_raw(source)
+    q0 = quat.normalize(config.load(source).experiment.initial_attitude)
+    for i, disc in enumerate(discs):
+        for ctl in plan.controllers:
+            kind = (("controller.kind", "euler-sta"),) if ctl == "euler" else ()
+            changes = _changes(plan, disc, q0, (*opts.overrides, *kind))
+            try:
+                config.load_dict(configfile.edit(raw, changes), str(source))
+            except QstMavError as exc:
+                what = f"the {ctl} law with the {disc} discretization"
+                if i:
+                    what = f"--compare flies the {disc} discretization with the same gains"
+                raise ValueError(
+                    f"{what}, and {source.name} cannot take it ({exc}); for a comparison of the "
+                    "steps fly --config quanser_3dof_tuned --compare"
+                ) from None
+
+
+def _changes(
+    plan: Plan, discretization: str, q0: Quat, overrides: tuple[tuple[str, Any], ...]
+) -> dict[str, Any]:
+    changes: dict[str, Any] = {
+        "controller.discretization": discretization,
+        "plant.initial_attitude": list(q0),
+        "failsafe.stale_timeout_s": LOCKSTEP_STALE_TIMEOUT_S,
+    }
+    if not plan.keep_pulses:
+        changes["disturbance.pulses"] = []
+    changes.update(overrides)
+    return changes
 
 
 def _derive(
@@ -328,15 +348,7 @@ def _derive(
     dest: Path,
     overrides: tuple[tuple[str, Any], ...] = (),
 ) -> Config:
-    changes: dict[str, Any] = {
-        "controller.discretization": discretization,
-        "plant.initial_attitude": list(q0),
-        "failsafe.stale_timeout_s": LOCKSTEP_STALE_TIMEOUT_S,
-    }
-    if not plan.keep_pulses:
-        changes["disturbance.pulses"] = []
-    changes.update(overrides)
-    return configfile.derive(source, changes, dest)
+    return configfile.derive(source, _changes(plan, discretization, q0, overrides), dest)
 
 
 def _metrics_of(
@@ -529,8 +541,7 @@ def run_experiment(opts: Options, progress: ProgressFactory = _no_progress) -> O
             "quanser_3dof*.toml have the paper's 15 s pitch, 30 s roll, 45 s both)"
         )
     other = "implicit" if disc == "explicit" else "explicit"
-    if opts.compare:
-        _check_compare(source, other)
+    _preflight(plan, opts, source, (disc, other) if opts.compare else (disc,))
     out = opts.out_dir or Path("results") / plan.name
     t_wall = time.monotonic()
     m, traces, files = _fly_one(plan, opts, source, disc, out, progress)
