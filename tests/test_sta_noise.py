@@ -124,6 +124,8 @@ def test_bench_sta_noise_set_changes_a_variants_law(capsys: pytest.CaptureFixtur
     assert changed["change"] == {"controller.perturbation_filter_s": 0.08}
     assert base["pulse_peak_deg"] > 0.5 and changed["pulse_peak_deg"] > 0.5
     assert changed["tv_nm"] != base["tv_nm"]
+    crossings = base["count_crossings_last10s"]  # the rig's encoders: three per-axis counts
+    assert len(crossings) == 3 and all(isinstance(n, int) and n >= 0 for n in crossings)
 
 
 def test_count_crossings_are_the_true_attitudes_count_changes() -> None:
