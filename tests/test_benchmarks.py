@@ -39,3 +39,49 @@ def test_monitor_benchmark_counts_what_it_sent(capsys):
     (row,) = out["end_to_end"]
     assert row["sent"] > 0 and 0 <= row["received"] <= row["sent"]
     assert out["per_message"]["parse_us"] > 0
+
+
+def test_relay_link_holds_each_datagram_and_sends_it_the_right_way():
+    """``bench relay_link``'s link: every datagram leaves no earlier than its hold, in due
+    order (jittered ones may overtake), upstream to the vehicle, downstream to the daemon."""
+    import time
+
+    from qst_mav.bench.relay_link import HeldLink
+
+    class Sock:
+        def __init__(self) -> None:
+            self.sent: list[tuple[bytes, object, float]] = []
+
+        def sendto(self, data: bytes, addr: object) -> None:
+            self.sent.append((data, addr, time.monotonic()))
+
+    class FakeRelay:
+        upstream = ("127.0.0.1", 1)
+        daemon_addr = ("127.0.0.1", 2)
+        up, listen = Sock(), Sock()
+
+    link = HeldLink(0.03, 0.0, seed=1)
+    relay = FakeRelay()
+    link.start(relay)  # type: ignore[arg-type]
+    t0 = time.monotonic()
+    assert link.hook("up")([], b"u1", 0) is None and link.hook("down")([], b"d1", 0) is None
+    link.hook("up")([], b"u2", 0)
+    deadline = t0 + 5.0
+    while len(relay.up.sent) + len(relay.listen.sent) < 3 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    link.stop()
+    assert [(d, a) for d, a, _ in relay.up.sent] == [
+        (b"u1", relay.upstream),
+        (b"u2", relay.upstream),
+    ]
+    assert [(d, a) for d, a, _ in relay.listen.sent] == [(b"d1", relay.daemon_addr)]
+    assert all(t - t0 >= 0.03 for _, _, t in relay.up.sent + relay.listen.sent)
+    jittered = HeldLink(0.01, 0.05, seed=3)  # not started: look at the queue only
+    t1 = time.monotonic()
+    for k in range(20):
+        jittered.hook("up")([], bytes([k]), 0)
+    t2 = time.monotonic()
+    queued = sorted(jittered._heap)
+    assert all(t1 + 0.01 <= due <= t2 + 0.06 for due, *_ in queued)
+    order = [data[0] for *_, data in queued]
+    assert sorted(order) == list(range(20)) and order != list(range(20))  # some overtake

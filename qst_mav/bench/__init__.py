@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, str] = {
     "monitor": "qst-mav monitor: msgs/s taken in with the dashboard drawing",
     "discretizations": "explicit, implicit, proper STA on the rig: settling, TV, saturation",
     "sta_noise": "comparison runs with one change each: steady error, torque TV, s RMS",
+    "relay_link": "real-time SITL and daemon through a UDP relay holding each datagram: error",
 }
 
 
