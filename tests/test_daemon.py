@@ -667,6 +667,28 @@ def test_a_vehicle_clock_restart_while_coasting_resets_at_once():
     assert link.controls[-1][0] == round((0.2 + 4 * 0.004) * 1e6)
 
 
+def test_a_reordered_late_sample_while_coasting_is_not_a_new_time_base():
+    """A jittery link delivers, after a gap that made the daemon coast, a sample older than
+    the last one by a few periods: a late sample of the same clock, rejected as backwards,
+    with the estimator's and the law's state kept (it once reset them, integral and all,
+    measured through a 0-30 ms jitter relay); the next fresh sample resumes from that state."""
+    d, _link, clock = _daemon()
+    t = _feed(d, clock, 100, 1.0, q=Q_NEAR)  # t: the next sample's time
+    spy = _Spy(d)
+    integral = d.pipeline.controller.integral
+    clock.advance(40 * MS)
+    d.tick(clock())
+    assert d.failsafe.coasting
+    n_rejected = d.counters.rejected
+    d.process([(clock(), AttitudeSample(round(t - 0.012, 6), Q_NEAR))])  # 3 periods late
+    assert d.counters.rejected == n_rejected + 1 and d.failsafe.coasting
+    assert spy.estimator_resets == 0 and spy.controller_resets == 0
+    assert d.pipeline.controller.integral == integral
+    _feed(d, clock, 5, round(t + 0.044, 6), q=Q_NEAR)
+    assert not d.failsafe.coasting and spy.estimator_resets == 0 and spy.controller_resets == 0
+    assert d.pipeline.controller.integral != (0.0, 0.0, 0.0)
+
+
 # ---- the run's lifetime (issue 16) -----------------------------------------------------------
 
 

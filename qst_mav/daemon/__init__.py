@@ -15,7 +15,9 @@ Failsafes (each has a test):
   keeps its integral terms (a router or a loaded machine's pause of tens of ms is not a reason
   to start over). Only when the gap outlasts ``failsafe.stale_coast_s`` (0.5 s) are estimator
   and controller reset, and control resumes from a fresh state; a stream that returns on
-  another time base (a restarted or jumped vehicle clock) ends the coasting at once. While the
+  another time base (a restarted or jumped vehicle clock) ends the coasting at once, while a
+  sample behind the last one by no more than the coast time is a late one a jittery link
+  reordered (rejected, the state kept). While the
   silence lasts a warning every 2 s says for how long; after ``--give-up`` seconds (10) the
   daemon gives up on the vehicle and exits 3 (:mod:`.lifetime`). A gap the daemon did not
   run through (a starved process) is seen from the kernel's stamp on the next sample: counted

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 import os
 import time
 from collections.abc import Callable
@@ -221,9 +222,15 @@ class Daemon:
         reset when the sample shows the vehicle's clock changed while coasting."""
         pl = self.pipeline
         res = pl.on_attitude(sample) if self.armed else pl.observe(sample)
-        if self.failsafe.new_time_base(res.rejected, _TIME_REASONS):
+        if self.failsafe.new_time_base(res.rejected, _TIME_REASONS, self._behind_s(res, sample)):
             res = pl.on_attitude(sample) if self.armed else pl.observe(sample)
         return res
+
+    def _behind_s(self, res: CycleResult, sample: AttitudeSample) -> float:
+        """How far a sample rejected as backwards is behind the last valid one (inf else)."""
+        if res.rejected != REJECT_BACKWARDS:
+            return math.inf
+        return self.pipeline.gate.last_attitude_t_s - sample.t_s
 
     def on_attitude(self, rx_ns: int, sample: AttitudeSample) -> None:
         """One control cycle (armed) or one estimator update (disarmed)."""
@@ -255,7 +262,7 @@ class Daemon:
     def on_superseded(self, rx_ns: int, sample: AttitudeSample) -> None:
         """An attitude sample with a newer one already queued behind it: too late to answer."""
         res = self.pipeline.observe(sample)
-        if self.failsafe.new_time_base(res.rejected, _TIME_REASONS):
+        if self.failsafe.new_time_base(res.rejected, _TIME_REASONS, self._behind_s(res, sample)):
             res = self.pipeline.observe(sample)
         if res.rejected is not None:
             self.counters.reject(res.rejected)

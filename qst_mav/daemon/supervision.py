@@ -150,11 +150,17 @@ class StaleFailsafe:
             self.coasting = False
         self.next_warning_ns = None
 
-    def new_time_base(self, why: str | None, time_reasons: tuple[str, ...]) -> bool:
+    def new_time_base(
+        self, why: str | None, time_reasons: tuple[str, ...], behind_s: float = math.inf
+    ) -> bool:
         """A sample rejected for its time while coasting: the vehicle came back with another
         clock (a restart, a jump), so the kept state belongs to the old one: reset now (the
-        caller runs the sample again)."""
+        caller runs the sample again). A sample behind the last valid one by no more than
+        the coast time (``behind_s``; inf when not behind) is a late one of this clock that a
+        jittery link reordered: it stays rejected and the state is kept."""
         if not (self.coasting and why in time_reasons):
+            return False
+        if behind_s * NS <= self.coast_ns:
             return False
         self._end_coast("telemetry back on another time base")
         return True
