@@ -21,7 +21,6 @@ move a little from run to run.
 from __future__ import annotations
 
 import argparse
-import csv
 import heapq
 import json
 import random
@@ -34,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from qst_mav import cliargs, config
+from qst_mav import cliargs, config, quat
 from qst_mav.daemon import run_daemon
 from qst_mav.sitl.process import SitlProcess
 from qst_mav.testing.udp_relay import UdpRelay
@@ -137,11 +136,12 @@ def fly(cfg_path: Path, delay_s: float, jitter_s: float, seconds: float) -> dict
 
 
 def _true_error(truth: Path) -> tuple[np.ndarray, np.ndarray]:
-    with open(truth, newline="") as f:
-        rows = list(csv.DictReader(f))
-    t = np.array([float(r["t_s"]) for r in rows])
-    w = np.abs(np.array([float(r["q_w"]) for r in rows]))
-    return t, np.degrees(2.0 * np.arccos(np.clip(w, 0.0, 1.0)))
+    """(t, error deg) from the SITL's ground-truth log, against the level hold flown."""
+    with open(truth, encoding="ascii") as f:
+        head = f.readline().strip().split(",")
+    data = np.loadtxt(truth, delimiter=",", skiprows=1, ndmin=2)
+    q = data[:, [head.index(k) for k in ("q_w", "q_x", "q_y", "q_z")]]
+    return data[:, head.index("t_s")], np.degrees(quat.angle_between_batch(q, quat.IDENTITY))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

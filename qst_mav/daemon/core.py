@@ -222,7 +222,9 @@ class Daemon:
         reset when the sample shows the vehicle's clock changed while coasting."""
         pl = self.pipeline
         res = pl.on_attitude(sample) if self.armed else pl.observe(sample)
-        if self.failsafe.new_time_base(res.rejected, _TIME_REASONS, self._behind_s(res, sample)):
+        if res.rejected is not None and self.failsafe.new_time_base(
+            res.rejected, _TIME_REASONS, self._behind_s(res, sample)
+        ):
             res = pl.on_attitude(sample) if self.armed else pl.observe(sample)
         return res
 
