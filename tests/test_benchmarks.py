@@ -85,3 +85,18 @@ def test_relay_link_holds_each_datagram_and_sends_it_the_right_way():
     assert all(t1 + 0.01 <= due <= t2 + 0.06 for due, *_ in queued)
     order = [data[0] for *_, data in queued]
     assert sorted(order) == list(range(20)) and order != list(range(20))  # some overtake
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--delay-ms", "-1"], "--delay-ms and --jitter-ms must be in [0, 1e4)"),
+        (["--jitter-ms", "nan"], "--delay-ms and --jitter-ms must be in [0, 1e4)"),
+        (["--seconds", "0"], "--seconds in (0, 600]"),
+        (["--config", "nope"], "'nope' is not a shipped configuration"),
+    ],
+)
+def test_relay_link_refuses_bad_arguments_in_one_line(capsys, argv, message):
+    assert main(["bench", "relay_link", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and message in err, err

@@ -21,6 +21,7 @@ move a little from run to run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import heapq
 import json
 import random
@@ -28,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -110,15 +112,17 @@ def fly(cfg_path: Path, delay_s: float, jitter_s: float, seconds: float) -> dict
         with relay:
             link.start(relay)
             try:
-                s = run_daemon(
-                    cfg,
-                    connect=f"udpout:127.0.0.1:{relay.port}",
-                    vehicle_time_s=seconds,
-                    log_dir=work,
-                    handle_signals=False,
-                    arm=True,
-                    wall_timeout_s=seconds + 30.0,
-                )
+                with _progress(seconds) as report:
+                    s = run_daemon(
+                        cfg,
+                        connect=f"udpout:127.0.0.1:{relay.port}",
+                        vehicle_time_s=seconds,
+                        log_dir=work,
+                        handle_signals=False,
+                        arm=True,
+                        wall_timeout_s=seconds + 30.0,
+                        progress=report,
+                    )
             finally:
                 link.stop()
     t, err = _true_error(truth)
@@ -133,6 +137,25 @@ def fly(cfg_path: Path, delay_s: float, jitter_s: float, seconds: float) -> dict
         "deadline_misses": s["deadline_misses"],
         "stale_events": s["stale_events"],
     }
+
+
+@contextlib.contextmanager
+def _progress(seconds: float) -> Iterator[Callable[[float], None]]:
+    """A bar on stderr (stdout keeps the one JSON line): vehicle seconds flown."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(
+        TextColumn("relay_link"),
+        BarColumn(),
+        TextColumn("{task.completed:5.1f}/{task.total:g} s"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        auto_refresh=False,  # drawn from the daemon's loop between cycles: no render thread
+    )
+    task = bar.add_task("flying", total=seconds)
+    with bar:
+        yield lambda t_s: bar.update(task, completed=min(t_s, seconds), refresh=True)
 
 
 def _true_error(truth: Path) -> tuple[np.ndarray, np.ndarray]:
